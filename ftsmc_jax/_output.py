@@ -1,0 +1,47 @@
+"""Writing results so that nothing half-written is ever left in the output folder."""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+
+def json_safe(x):
+    """Replace inf/nan by None (JSON has neither) recursively."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    return x
+
+
+def write_json(path, obj):
+    Path(path).write_text(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
+
+
+@contextlib.contextmanager
+def staged_output(out_dir):
+    """Yield a fresh staging folder beside ``out_dir``; on success its files are moved into
+    ``out_dir`` (each by an atomic rename), on any error the staging folder is removed and
+    ``out_dir`` is left as it was."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out_dir}: exists and is not a directory")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    try:
+        yield stage
+        out.mkdir(exist_ok=True)
+        for item in sorted(stage.iterdir()):
+            target = out / item.name
+            if target.is_dir() and not item.is_dir():
+                shutil.rmtree(target)
+            os.replace(item, target)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)

@@ -1,0 +1,24 @@
+"""Frozen dataclasses that are JAX pytrees.
+
+Array fields are leaves; fields listed in ``static`` are metadata (part of the tree
+structure), so changing them recompiles instead of being traced.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+
+
+def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
+    """Decorator: ``@pytree_dataclass`` or ``@pytree_dataclass(static=("kind",))``."""
+
+    def wrap(c):
+        c = dataclasses.dataclass(frozen=True)(c)
+        names = [f.name for f in dataclasses.fields(c)]
+        data = [n for n in names if n not in static]
+        jax.tree_util.register_dataclass(c, data_fields=data, meta_fields=list(static))
+        c.replace = lambda self, **kw: dataclasses.replace(self, **kw)
+        return c
+
+    return wrap if cls is None else wrap(cls)

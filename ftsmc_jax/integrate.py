@@ -1,0 +1,118 @@
+"""Classical RK4 on pytrees, and the graded time grid that tames the loop's stiff start.
+
+The paper's loop starts with ``S1(0) = 14.1``, so ``k5 |S|^5 ~ 8e6`` and its local stiffness
+``5 k5 |S|^4`` is ~3e6 s^-1: any fixed step that is practical later is unstable at t = 0 (SPEC 6).
+Under the reaching law the stiffness decays like ``1/t``, so a step that grows geometrically
+from ``dt_first`` (``h_k = dt_first * growth^k``, i.e. ``h(t) = dt_first + (growth - 1) t``)
+keeps ``stiffness * h`` nearly constant until it reaches ``dt``; after that the grid is uniform.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import numpy as np
+
+
+def rk4_step(fun, t, y, h):
+    """One classical Runge-Kutta step of ``y' = fun(t, y)[0]``.
+
+    ``fun`` returns ``(dy, aux)``; the aux of the first stage (the signals at ``(t, y)``) is
+    returned with the new state, so outputs cost no extra evaluation.
+    """
+    def axpy(a, dy, base):
+        return jax.tree_util.tree_map(lambda b, d: b + a * d, base, dy)
+
+    k1, aux = fun(t, y)
+    k2, _ = fun(t + 0.5 * h, axpy(0.5 * h, k1, y))
+    k3, _ = fun(t + 0.5 * h, axpy(0.5 * h, k2, y))
+    k4, _ = fun(t + h, axpy(h, k3, y))
+    y1 = jax.tree_util.tree_map(
+        lambda b, a1, a2, a3, a4: b + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4), y, k1, k2, k3, k4)
+    return y1, aux
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TimeGrid:
+    """Steps of one simulation.
+
+    The graded phase (numpy arrays, start times ``graded_t`` and steps ``graded_h``) covers
+    ``[0, graded_cells * dt]`` and lands exactly on every multiple of ``dt``; the uniform phase
+    takes ``n_cells - graded_cells`` steps of ``dt``. ``graded_cells`` is a multiple of
+    ``save_stride`` so samples (every ``save_stride`` cells) fall on a uniform grid.
+    ``graded_sample_index``: indices of graded steps that start at a sample time.
+    """
+
+    dt: float
+    n_cells: int
+    save_stride: int
+    graded_t: np.ndarray
+    graded_h: np.ndarray
+    graded_cells: int
+    graded_sample_index: np.ndarray
+
+    @property
+    def t_final(self) -> float:
+        return self.n_cells * self.dt
+
+    @property
+    def n_steps(self) -> int:
+        return len(self.graded_h) + self.n_cells - self.graded_cells
+
+    @property
+    def sample_times(self) -> np.ndarray:
+        return np.arange(self.n_cells // self.save_stride + 1) * self.save_stride * self.dt
+
+
+def _whole_ratio(a, b, what):
+    k = round(a / b)
+    if k < 1 or abs(k * b - a) > 1e-9 * max(abs(a), abs(b)):
+        raise ValueError(what)
+    return k
+
+
+def time_grid(t_final: float, dt: float, dt_first: float | None = None, growth: float = 1.02,
+              save_every: float | None = None) -> TimeGrid:
+    """Build the graded grid. ``dt_first=None`` (or ``>= dt``) gives a uniform grid."""
+    n_cells = _whole_ratio(t_final, dt, "simulation.t_final must be a whole number of dt")
+    stride = 1 if save_every is None else _whole_ratio(
+        save_every, dt, "simulation.save_every must be a whole number of dt")
+    if n_cells % stride:
+        raise ValueError("simulation.t_final must be a whole number of simulation.save_every")
+
+    ts, hs, cells = [], [], []
+    t, cell = 0.0, 0          # t is exactly cell * dt whenever a step lands on a boundary
+    graded = dt_first is not None and dt_first < dt and growth > 1.0
+    if graded:
+        while cell < n_cells:
+            h = dt_first + (growth - 1.0) * t
+            if h >= dt and t == cell * dt:
+                break
+            boundary = (cell + 1) * dt
+            ts.append(t)
+            cells.append(cell if t == cell * dt else -1)
+            if t + h >= boundary * (1 - 1e-12):
+                hs.append(boundary - t)
+                cell += 1
+                t = cell * dt
+            else:
+                hs.append(h)
+                t = t + h
+    # Fill uniform steps so that the graded phase ends on a sample boundary.
+    end = min(n_cells, -(-cell // stride) * stride) if graded else 0
+    while cell < end:
+        ts.append(cell * dt)
+        cells.append(cell)
+        hs.append(dt)
+        cell += 1
+    cells = np.asarray(cells, dtype=np.int64)
+    sample_index = np.nonzero((cells >= 0) & (cells % stride == 0))[0]
+    return TimeGrid(dt=dt, n_cells=n_cells, save_stride=stride, graded_t=np.asarray(ts),
+                    graded_h=np.asarray(hs), graded_cells=cell,
+                    graded_sample_index=sample_index)
+
+
+def graded_steps_count(dt: float, dt_first: float, growth: float) -> int:
+    """Rough count of extra steps the grading costs (for documentation and checks)."""
+    return int(math.ceil(math.log(dt / dt_first) / math.log(growth)))
