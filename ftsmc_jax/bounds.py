@@ -46,11 +46,12 @@ def _power_sum_time(coeffs, powers, upper=None):
         lo = jnp.minimum(lo, top - _WINDOW / (1 - p_lo))
     lower_tail = jnp.exp((1 - p_lo) * lo) / (c_lo * (1 - p_lo))
 
+    dtype = jnp.result_type(lo)
     width = (top - lo) / _PANELS
-    left = lo[..., None] + width[..., None] * jnp.arange(_PANELS)
-    u = left[..., None] + 0.5 * width[..., None, None] * (jnp.asarray(_GL_NODES) + 1)
+    left = lo[..., None] + width[..., None] * jnp.arange(_PANELS, dtype=dtype)
+    u = left[..., None] + 0.5 * width[..., None, None] * (jnp.asarray(_GL_NODES, dtype) + 1)
     denom = sum(c[..., None, None] * jnp.exp((p - 1) * u) for c, p in zip(coeffs, powers))
-    body = 0.5 * width * jnp.sum(jnp.asarray(_GL_WEIGHTS) / denom, axis=(-1, -2))
+    body = 0.5 * width * jnp.sum(jnp.asarray(_GL_WEIGHTS, dtype) / denom, axis=(-1, -2))
     total = body + lower_tail + upper_tail
     if upper is not None:
         total = jnp.where(upper > 0, total, 0.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._powers import abs_pow, sig_pow
 from ._pytree import pytree_dataclass
 from .arm import Arm, arm_terms
 from .controllers import NTSMCGains, fixed_time_torque, ntsmc_torque
@@ -124,3 +125,36 @@ def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):
     out = Outputs(q=x.q, dq=x.dq, q_ref=qd, e=e, de=de, tau=tau, S=S, disturbance=w,
                   disturbance_estimate=w_hat)
     return dx, out
+
+
+# ----------------------------------------------------------------------------- surface chart
+# The FTSMC law puts ``-k2 a1 |e|^(a1-1) e'`` into the joint acceleration: an integrable but
+# unbounded singularity each time an error component crosses zero. A fixed-step RK4 that
+# samples it near the crossing makes an O(h) velocity error of random size (measured: up to
+# 2e-5 rad over 2 s at dt = 1e-4 and, by bad luck, no better at 5e-5). Because the true arm is
+# ``(1 + dM) M0``, that singular part of q'' is exactly ``-gamma d/dt[k2 sig(e)^a1]`` with
+# ``gamma = 1/(1 + dM)`` whenever the torque is not clipped. Integrating
+# ``p = q' + gamma k2 sig(e)^a1`` instead of q' removes it: ``p'`` is Hoelder-continuous. The
+# chart is exact (q' is recovered from p and q), so this is the same ODE in other coordinates.
+def chart_gamma(system: System, scenario: Scenario, previous_torque):
+    """The coefficient of the chart for the coming step (0: plain coordinates)."""
+    gamma = 1 / (1 + scenario.errors.mass)
+    if system.torque_limited:
+        clipped = jnp.any(jnp.abs(previous_torque) >= system.torque_limit)
+        gamma = jnp.where(clipped, jnp.zeros_like(gamma), gamma)
+    return gamma
+
+
+def chart_offset(system: System, t, q, gamma):
+    """``gamma k2 sig(e)^a1``: p = q' + offset."""
+    qd, _, _ = reference(system.reference, t)
+    return gamma * system.gains.k2 * sig_pow(q - qd, system.gains.alpha1)
+
+
+def chart_rhs(system: System, scenario: Scenario, gamma, t, y: LoopState):
+    """:func:`closed_loop_rhs` in the surface chart (``y.dq`` holds p)."""
+    x = y.replace(dq=y.dq - chart_offset(system, t, y.q, gamma))
+    dx, out = closed_loop_rhs(system, scenario, t, x)
+    g = system.gains
+    dp = dx.dq + gamma * g.k2 * g.alpha1 * abs_pow(out.e, g.alpha1 - 1) * out.de
+    return dx.replace(dq=dp), out

@@ -49,7 +49,7 @@ DEFAULTS: dict[str, dict] = {
     "rbf": {"nodes": 16, "width": 1.5, "centers": [-1.5, 1.5], "gamma": 10.0, "sigma": 0.05,
             "acceleration": "filtered", "filter_time_constant": 1e-3},
     "ntsmc": {"beta": 2.0, "p": 5, "q": 3, "K": [20.0, 20.0], "boundary_layer": 0.05},
-    "simulation": {"t_final": 40.0, "dt": 1e-4, "dt_first": 1e-12, "growth": 1.02,
+    "simulation": {"t_final": 40.0, "dt": 5e-5, "dt_first": 1e-12, "growth": 1.02,
                    "save_every": 1e-3, "precision": "float64"},
     "initial": {"q": [0.2, 0.2], "dq": [0.0, 0.0]},
     "metrics": {"rise_fraction": 0.1, "settle_fraction": 0.02, "convergence_band": 1e-3,

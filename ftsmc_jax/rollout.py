@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._pytree import pytree_dataclass
-from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
+from .closed_loop import (LoopState, Outputs, Scenario, System, chart_gamma, chart_offset,
+                          chart_rhs, closed_loop_rhs, initial_state)
 from .integrate import TimeGrid, rk4_step
 from .metrics import MetricConfig, Metrics, metrics_finalize, metrics_init, metrics_update
 
@@ -62,7 +63,14 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
             return closed_loop_rhs(system, scenario, t, x)
 
         def step(x, acc, t, h):
-            x1, out = rk4_step(fun, t, x, h)
+            if system.controller == "ntsmc":
+                x1, out = rk4_step(fun, t, x, h)
+            else:   # integrate in the surface chart (see closed_loop.chart_rhs)
+                gamma = chart_gamma(system, scenario, acc.previous_torque)
+                y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
+                y1, out = rk4_step(lambda s, v: chart_rhs(system, scenario, gamma, s, v),
+                                   t, y, h)
+                x1 = y1.replace(dq=y1.dq - chart_offset(system, t + h, y1.q, gamma))
             return x1, metrics_update(metric_config, steady_start, acc, t, h, out, x), out
 
         if checkpoint:

@@ -1,0 +1,60 @@
+"""Batching: a vmapped batch equals the same scenarios run one at a time, and a trajectory's
+result does not depend on its place in the batch."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import SEED
+from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
+from ftsmc_jax.config import build_scenario
+
+SETTINGS = ["simulation.t_final=0.02", "simulation.save_every=0.001",
+            "disturbance.kind=multisine", "disturbance.amplitude=2.0", "disturbance.seed=11"]
+STARTS, SEEDS = 32, 32
+
+
+@pytest.fixture(scope="module")
+def batch():
+    rng = np.random.default_rng(SEED)
+    starts = [(rng.uniform(-0.5, 0.5, 2).tolist(), rng.uniform(-0.5, 0.5, 2).tolist())
+              for _ in range(STARTS)]
+    cfg = resolve_config(overrides=SETTINGS)
+    scenarios = []
+    for q0, dq0 in starts:
+        c = resolve_config(overrides=SETTINGS, base={"initial": {"q": q0, "dq": dq0}})
+        for index in range(SEEDS):          # force drawn from fold_in(seed, index)
+            scenarios.append(build_scenario(c, index=index))
+    setup = build_setup(cfg)
+    run = make_simulator(setup.grid, setup.metric_config)
+    return setup, run, scenarios
+
+
+def summary(rollout):
+    return (rollout.final_state, rollout.metrics.ise, rollout.metrics.peak_torque)
+
+
+def test_batch_of_1024_equals_one_at_a_time(batch):
+    setup, run, scenarios = batch
+    assert len(scenarios) == 1024
+    batched = jax.jit(jax.vmap(run, in_axes=(None, 0)))(setup.system, stack_scenarios(scenarios))
+    single = jax.jit(run)
+    for i, scenario in enumerate(scenarios):
+        one = single(setup.system, scenario)
+        for a, b in zip(jax.tree_util.tree_leaves(summary(one)),
+                        jax.tree_util.tree_leaves(summary(batched))):
+            np.testing.assert_allclose(b[i], a, rtol=1e-12, atol=1e-15, err_msg=f"scenario {i}")
+    # the force seeds matter: scenarios that differ only in their index differ
+    assert not np.allclose(np.asarray(batched.final_state.q[0]), np.asarray(batched.final_state.q[1]))
+
+
+def test_reordering_the_batch_changes_no_trajectory(batch):
+    setup, run, scenarios = batch
+    batched = jax.jit(jax.vmap(run, in_axes=(None, 0)))
+    stacked = stack_scenarios(scenarios)
+    perm = np.random.default_rng(SEED + 1).permutation(len(scenarios))
+    shuffled = jax.tree_util.tree_map(lambda x: x[perm], stacked)
+    a = batched(setup.system, stacked)
+    b = batched(setup.system, shuffled)
+    for x, y in zip(jax.tree_util.tree_leaves(summary(a)), jax.tree_util.tree_leaves(summary(b))):
+        np.testing.assert_array_equal(np.asarray(x)[perm], np.asarray(y))

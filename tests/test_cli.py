@@ -1,0 +1,131 @@
+"""Command line: the simulate contract (files, shapes, resolved configuration) and bad input
+(status 2, one line naming the key, no traceback, nothing written)."""
+import json
+import os
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from ftsmc_jax.cli import main
+from ftsmc_jax.config import resolve_config
+
+SHORT = ["--set", "simulation.t_final=0.05", "--set", "simulation.save_every=0.005"]
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "run"
+    assert main(["simulate", *SHORT, "--set", "controller.k1=[40, 20]", "--out", str(out)]) == 0
+    return out
+
+
+def test_simulate_writes_the_contract(simulated):
+    names = sorted(os.listdir(simulated))
+    for required in ("trajectory.npz", "metrics.json", "config.toml", "tracking.png",
+                     "torque.png", "disturbance.png"):
+        assert required in names
+    assert not any(n.startswith(".") for n in os.listdir(simulated.parent))  # no staging left
+    data = np.load(simulated / "trajectory.npz")
+    t = data["t"]
+    np.testing.assert_allclose(t, np.arange(11) * 0.005, atol=1e-12)
+    for key in ("q", "dq", "q_ref", "tau", "S", "disturbance", "disturbance_estimate"):
+        assert data[key].shape == (11, 2), key
+        assert np.all(np.isfinite(data[key]))
+    np.testing.assert_allclose(data["q"][0], [0.2, 0.2])
+    np.testing.assert_allclose(data["q_ref"][:, 0], 0.14 * np.sin(0.5 * t), atol=1e-14)
+    metrics = json.loads((simulated / "metrics.json").read_text())
+    assert metrics["diverged"] is False
+    assert len(metrics["metrics"]["steady_state_error"]) == 2
+
+
+def test_written_config_reproduces_the_run_settings(simulated):
+    written = tomllib.loads((simulated / "config.toml").read_text())
+    assert written["controller"]["k1"] == [40.0, 20.0]
+    assert written["simulation"]["t_final"] == 0.05
+    assert resolve_config(simulated / "config.toml") == written
+
+
+def test_no_plots(tmp_path):
+    assert main(["simulate", *SHORT, "--no-plots", "--out", str(tmp_path / "r")]) == 0
+    assert not list((tmp_path / "r").glob("*.png"))
+
+
+BAD = [
+    (["--set", "controller.k1=[0, 20]"], "controller.k1"),
+    (["--set", "controller.k4=-1"], "controller.k4"),
+    (["--set", "controller.alpha1=1.0"], "controller.alpha1"),
+    (["--set", "controller.alpha2=0"], "controller.alpha2"),
+    (["--set", "controller.beta1=1"], "controller.beta1"),
+    (["--set", "controller.beta2=0.5"], "controller.beta2"),
+    (["--set", "controller.k2=nan"], "controller.k2"),
+    (["--set", "rbf.gamma=inf"], "rbf.gamma"),
+    (["--set", "controller.k3=[1, 2, 3]"], "controller.k3"),
+    (["--set", "initial.q=[0.1]"], "initial.q"),
+    (["--set", "simulation.dt=0"], "simulation.dt"),
+    (["--set", "simulation.dt=-1e-4"], "simulation.dt"),
+    (["--set", "simulation.t_final=1e-5"], "simulation.t_final"),
+    (["--set", "rbf.nodes=0"], "rbf.nodes"),
+    (["--set", "rbf.width=0"], "rbf.width"),
+    (["--set", "controller.k6=1"], "controller.k6"),
+    (["--set", "solver.order=4"], "solver"),
+    (["--set", "controller.kind=pid"], "controller.kind"),
+    (["--set", "simulation.save_every=0.00007"], "simulation.save_every"),
+    (["--set", "nodot=3"], "nodot"),
+]
+
+
+def assert_bad(capsys, argv, needle, out):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert needle in err, err
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args,key", BAD)
+def test_bad_values_exit_2_with_one_line(capsys, tmp_path, args, key):
+    out = tmp_path / "never"
+    assert_bad(capsys, ["simulate", *args, "--out", str(out)], key, out)
+
+
+def test_bad_files(capsys, tmp_path):
+    out = tmp_path / "never"
+    missing = tmp_path / "missing.toml"
+    assert_bad(capsys, ["simulate", "--config", str(missing), "--out", str(out)],
+               "missing.toml", out)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[controller\nk1 = [1, 2]\n")
+    assert_bad(capsys, ["simulate", "--config", str(broken), "--out", str(out)],
+               "broken.toml", out)
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[controller]\ngain = 3\n")
+    assert_bad(capsys, ["simulate", "--config", str(unknown), "--out", str(out)],
+               "controller.gain", out)
+    section = tmp_path / "section.toml"
+    section.write_text("[solver]\norder = 4\n")
+    assert_bad(capsys, ["simulate", "--config", str(section), "--out", str(out)], "solver", out)
+    assert_bad(capsys, ["bounds", "--config", str(missing)], "missing.toml", out)
+
+
+def test_failed_run_leaves_an_existing_output_untouched(capsys, simulated):
+    before = {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()}
+    assert main(["simulate", "--set", "rbf.width=-1", "--out", str(simulated)]) == 2
+    assert {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()} == before
+
+
+def test_real_process_exit_status_and_no_traceback(tmp_path):
+    out = tmp_path / "never"
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "simulate", "--set",
+                           "controller.beta2=1", "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "controller.beta2" in proc.stderr
+    assert "Traceback" not in proc.stderr and not out.exists()
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "simulate"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2 and "--out" in proc.stderr
+    assert proc.stderr.strip().count("\n") == 0
