@@ -48,7 +48,10 @@ DEFAULTS: dict[str, dict] = {
                    "torque_limit": 0.0},
     "rbf": {"nodes": 16, "width": 1.5, "centers": [-1.5, 1.5], "gamma": 10.0, "sigma": 0.05,
             "acceleration": "filtered", "filter_time_constant": 1e-3},
-    "ntsmc": {"beta": 2.0, "p": 5, "q": 3, "K": [20.0, 20.0], "boundary_layer": 0.05},
+    # Comparison controller [15]: the paper gives no gains (SPEC 8.10). These track the paper's
+    # scenario with e_ss ~ 2e-4 rad, settling ~1 s and a peak torque of ~15 N m: the size of the
+    # proposed law's torque after its first 10 ms, and under the 50 N m limit of issue 4's runs.
+    "ntsmc": {"beta": 1.0, "p": 5, "q": 3, "K": [50.0, 50.0], "boundary_layer": 0.002},
     "simulation": {"t_final": 40.0, "dt": 5e-5, "dt_first": 1e-12, "growth": 1.02,
                    "save_every": 1e-3, "precision": "float64"},
     "initial": {"q": [0.2, 0.2], "dq": [0.0, 0.0]},

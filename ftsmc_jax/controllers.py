@@ -14,8 +14,11 @@ KINDS = ("ftsmc-rbf", "ftsmc", "ntsmc")
 
 @pytree_dataclass
 class NTSMCGains:
-    """beta: () s^-... surface gain; p, q: () odd integers with 1 < p/q < 2 (as floats);
-    K: (n,) switching gain, rad/s^2; boundary_layer: () width of the saturation."""
+    """Gains of the nonsingular terminal sliding mode controller.
+
+    beta: () surface gain; p, q: () odd integers with 1 < p/q < 2 (stored as floats);
+    K: (n,) switching gain, rad/s^2; boundary_layer: () width phi of ``sat(s/phi)``, which
+    replaces ``sign(s)`` to avoid chattering."""
 
     beta: jax.Array
     p: jax.Array

@@ -129,3 +129,39 @@ def test_real_process_exit_status_and_no_traceback(tmp_path):
                           text=True, timeout=120)
     assert proc.returncode == 2 and "--out" in proc.stderr
     assert proc.stderr.strip().count("\n") == 0
+
+
+def test_three_link_chain_from_a_config_file(tmp_path):
+    """n != 2 takes the autodiff Lagrangian; every per-joint key must have n entries."""
+    cfg = tmp_path / "three.toml"
+    cfg.write_text("""
+[arm]
+masses = [1.5, 1.0, 0.6]
+lengths = [0.4, 0.3, 0.25]
+[reference]
+amplitude = 0.1
+frequency = 0.5
+phase = [0.0, 1.0, 2.0]
+offset = 0.0
+step_size = 0.0
+[controller]
+k1 = 20.0
+k2 = 10.0
+k3 = 10.0
+k4 = 15.0
+k5 = 15.0
+[ntsmc]
+K = 50.0
+[initial]
+q = [0.1, 0.2, -0.1]
+dq = [0.0, 0.0, 0.0]
+[simulation]
+t_final = 0.02
+save_every = 0.005
+""")
+    out = tmp_path / "r3"
+    assert main(["simulate", "--config", str(cfg), "--no-plots", "--out", str(out)]) == 0
+    data = np.load(out / "trajectory.npz")
+    assert data["q"].shape == (5, 3) and np.all(np.isfinite(data["tau"]))
+    written = tomllib.loads((out / "config.toml").read_text())
+    assert written["arm"]["com"] == [0.2, 0.15, 0.125]
