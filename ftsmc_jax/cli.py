@@ -102,10 +102,17 @@ def cmd_simulate(args) -> int:
     print(f"ftsmc simulate: {cfg['controller']['kind']}, {grid.t_final:g} s, "
           f"{grid.n_steps:,} steps ({len(grid.graded_h):,} graded), "
           f"{cfg['simulation']['precision']}", file=sys.stderr)
-    run = jax.jit(make_simulator(grid, setup.metric_config, save=True))
+    def progress(cell):
+        if sys.stderr.isatty():
+            print(f"\r  simulating: {100 * int(cell) / grid.n_cells:5.1f} % "
+                  f"(t = {int(cell) * grid.dt:.2f} s)", end="", file=sys.stderr, flush=True)
+
+    run = jax.jit(make_simulator(grid, setup.metric_config, save=True, progress=progress))
     start = time.perf_counter()
     result = jax.block_until_ready(run(setup.system, setup.scenario))
     wall = time.perf_counter() - start
+    if sys.stderr.isatty():
+        print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
     print(f"  done in {wall:.1f} s (compile included)", file=sys.stderr)
 
     outputs = result.trajectory.outputs

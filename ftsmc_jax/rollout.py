@@ -46,11 +46,13 @@ def _select(flag, new, old):
 
 
 def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(), *,
-                   save: bool = False, unroll: int = 1, checkpoint: bool = False):
+                   save: bool = False, unroll: int = 1, checkpoint: bool = False,
+                   progress=None, progress_updates: int = 50):
     """A pure ``run(system, scenario) -> Rollout`` for one trajectory on ``grid``.
 
     ``checkpoint=True`` rematerialises each step in reverse mode (memory ~ state per step
-    instead of every RK4 stage).
+    instead of every RK4 stage). ``progress``: optional host callable ``progress(cell)``
+    called about ``progress_updates`` times with the grid cell reached (for long runs).
     """
     steady_start = metric_config.steady_start(grid.t_final)
     n_uniform = grid.n_cells - grid.graded_cells
@@ -94,9 +96,14 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
         # round-off in t and carry no per-step input arrays.
         dt = jnp.asarray(grid.dt, dtype)
 
+        every = max(1, n_uniform // max(1, progress_updates))
+
         def uniform_body(carry, _):
             x, acc, k = carry
             x, acc, out = step(x, acc, k.astype(dtype) * dt, dt)
+            if progress is not None:
+                jax.lax.cond(k % every == 0, lambda c: jax.debug.callback(progress, c),
+                             lambda c: None, k)
             return (x, acc, k + 1), out
 
         carry = (x, acc, jnp.asarray(grid.graded_cells, jnp.int32))
