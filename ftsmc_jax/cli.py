@@ -39,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.set_defaults(func=cmd_simulate)
 
+    sub.add_parser("bench", help="benchmark throughput, gradients, memory and baselines "
+                   "(see ftsmc bench --help)", add_help=False)
+
     p = sub.add_parser("bounds", help="print the fixed-time bounds of SPEC 5")
     _add_config_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -150,6 +153,11 @@ def cmd_simulate(args) -> int:
 def main(argv=None) -> int:
     from .config import ConfigError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:   # its own option parser lives beside the experiments
+        from experiments.bench import main as bench_main
+
+        return bench_main(argv[1:])
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
