@@ -107,6 +107,7 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     ours = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
     q_ours = np.asarray(ours(setup.system, scenarios).final_state.q)
     loop = NumpyLoop(cfg)
+    one_at_a_time = min(one_at_a_time, batch)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
