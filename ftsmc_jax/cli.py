@@ -93,11 +93,13 @@ def cmd_simulate(args) -> int:
     cfg = _resolve(args)
     _setup_jax()
     import jax
+    import jax.numpy as jnp
     import numpy as np
 
     from ._output import staged_output, write_json
     from .bounds import bounds_report
     from .config import build_gains, build_setup, to_toml
+    from .metrics import METRIC_NAMES
     from .rollout import make_simulator
 
     setup = build_setup(cfg)
@@ -123,12 +125,7 @@ def cmd_simulate(args) -> int:
     for name in ("q", "dq", "q_ref", "tau", "S", "disturbance", "disturbance_estimate"):
         traj[name] = np.asarray(getattr(outputs, name))
     m = result.metrics
-    metrics = {name: np.asarray(getattr(m, name)).tolist()
-               for name in ("rise_time", "settling_time", "steady_state_error", "ise", "iae",
-                            "peak_torque", "torque_variation", "reaching_time",
-                            "convergence_time")}
-    import jax.numpy as jnp
-
+    metrics = {name: np.asarray(getattr(m, name)).tolist() for name in METRIC_NAMES}
     summary = {"controller": cfg["controller"]["kind"], "t_final": grid.t_final,
                "steps": grid.n_steps, "precision": cfg["simulation"]["precision"],
                "wall_time_s": wall, "diverged": bool(m.diverged), "metrics": metrics,

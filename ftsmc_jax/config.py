@@ -12,7 +12,6 @@ import math
 import tomllib
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 
 from .arm import Arm

@@ -9,7 +9,6 @@ keeps ``stiffness * h`` nearly constant until it reaches ``dt``; after that the 
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import numpy as np
@@ -112,7 +111,3 @@ def time_grid(t_final: float, dt: float, dt_first: float | None = None, growth: 
                     graded_h=np.asarray(hs), graded_cells=cell,
                     graded_sample_index=sample_index)
 
-
-def graded_steps_count(dt: float, dt_first: float, growth: float) -> int:
-    """Rough count of extra steps the grading costs (for documentation and checks)."""
-    return int(math.ceil(math.log(dt / dt_first) / math.log(growth)))

@@ -10,11 +10,9 @@ Two modes:
 """
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._pytree import pytree_dataclass
 from .closed_loop import (LoopState, Outputs, Scenario, System, chart_gamma, chart_offset,

@@ -1,7 +1,6 @@
 """Batching: a vmapped batch equals the same scenarios run one at a time, and a trajectory's
 result does not depend on its place in the batch."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -1,6 +1,5 @@
 """The paper's default 40 s run: SPEC 6's reference steady-state errors, and float32."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

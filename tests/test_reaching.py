@@ -3,7 +3,6 @@ exactly, so each joint's measured reaching time must equal the exact integral
 int_0^|S_i(0)| dS / (k4 S^a2 + k5 S^b2) — here computed by scipy, independently of
 ftsmc_jax.bounds — from starts as far as |e0| = 3 rad."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import quad
