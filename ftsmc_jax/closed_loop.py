@@ -60,7 +60,7 @@ class Scenario:
 @pytree_dataclass
 class LoopState:
     """q, dq: (n,) joint angles (rad) and rates (rad/s); z: (n,) velocity-filter state;
-    W: (nodes, n) network weights."""
+    W: (n, nodes) network weights, stored transposed (the paper's W is nodes x n)."""
 
     q: jax.Array
     dq: jax.Array
@@ -90,7 +90,7 @@ def initial_state(system: System, scenario: Scenario) -> LoopState:
     n = scenario.q0.shape[0]
     nodes = system.network.centers.shape[0]
     return LoopState(q=scenario.q0, dq=scenario.dq0, z=scenario.dq0,
-                     W=jnp.zeros((nodes, n), scenario.q0.dtype))
+                     W=jnp.zeros((n, nodes), scenario.q0.dtype))
 
 
 def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):

@@ -3,6 +3,10 @@
 ``psi_j(Z) = exp(-||Z - c_j||^2 / (2 b^2))``; the estimate of the composite disturbance is
 ``W^T psi(Z)``; the weights follow the sigma-modified law (22),
 ``W' = Gamma (psi (M0^-1 S)^T - sigma W)``.
+
+The weights are stored transposed, as ``Wt = W^T`` of shape (n, nodes): under ``vmap`` the
+batch comes first, and keeping the 16 nodes (not the 2 joints) innermost lets XLA vectorise
+the weight arithmetic (measured in BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -43,11 +47,12 @@ def rbf_basis(net: RBFNetwork, Z):
     return jnp.exp(-jnp.maximum(dist2, 0.0) / (2 * net.width**2))
 
 
-def disturbance_estimate(W, psi):
-    """``W^T psi``: (n,)."""
-    return psi @ W
+def disturbance_estimate(Wt, psi):
+    """``W^T psi`` from the transposed weights ``Wt`` (n, nodes): (n,)."""
+    return Wt @ psi
 
 
-def adaptive_law(net: RBFNetwork, W, psi, S, M0):
-    """Paper (22) with sigma-modification (minus sign, SPEC 8.7): (nodes, n)."""
-    return net.gamma * (psi[:, None] * solve_small(M0, S)[None, :] - net.sigma * W)
+def adaptive_law(net: RBFNetwork, Wt, psi, S, M0):
+    """Paper (22) with sigma-modification (minus sign, SPEC 8.7), for the transposed weights:
+    ``Wt' = Gamma ((M0^-1 S) psi^T - sigma Wt)``, (n, nodes)."""
+    return net.gamma * (solve_small(M0, S)[:, None] * psi[None, :] - net.sigma * Wt)
