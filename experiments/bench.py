@@ -19,6 +19,7 @@ QUICK_BATCHES = (1, 64, 1024)
 
 
 def _setup(precision, uniform_steps, batch, seed=0):
+    import jax.numpy as jnp
     import numpy as np
 
     from ftsmc_jax import build_setup, resolve_config, stack_scenarios
@@ -33,9 +34,11 @@ def _setup(precision, uniform_steps, batch, seed=0):
     rng = np.random.default_rng(seed)
     q0 = rng.uniform(-0.5, 0.5, (batch, 2))
     dq0 = rng.uniform(-0.5, 0.5, (batch, 2))
-    scenarios = [build_scenario(resolve_config(overrides=overrides,
-                                               base={"initial": {"q": a.tolist(), "dq": b.tolist()}}),
-                                index=i) for i, (a, b) in enumerate(zip(q0, dq0))]
+    # One resolved config for all: only the initial state and the force index differ.
+    dtype = setup.dtype
+    scenarios = [build_scenario(cfg, index=i).replace(q0=jnp.asarray(a, dtype),
+                                                      dq0=jnp.asarray(b, dtype))
+                 for i, (a, b) in enumerate(zip(q0, dq0))]
     return cfg, setup, stack_scenarios(scenarios), q0, dq0
 
 

@@ -22,6 +22,7 @@ def main(argv=None):
     parser.add_argument("--precision", choices=("float64", "float32"), default="float64")
     args = parser.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
     import numpy as np
 
     from ftsmc_jax import batch_simulator, build_setup, resolve_config, stack_scenarios
@@ -34,9 +35,8 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     scenarios = []
     for i in range(args.batch):
-        c = resolve_config(overrides=[f"simulation.precision={args.precision}"],
-                           base={"initial": {"q": rng.uniform(-0.5, 0.5, 2).tolist()}})
-        scenarios.append(build_scenario(c, index=i))
+        q0 = jnp.asarray(rng.uniform(-0.5, 0.5, 2), setup.dtype)
+        scenarios.append(build_scenario(cfg, index=i).replace(q0=q0))
     batch = stack_scenarios(scenarios)
     run = batch_simulator(setup.grid, setup.metric_config)
     start = time.perf_counter()
