@@ -20,7 +20,7 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/ftsmc simulate --out out/demo
+	$(BIN)/ftsmc reproduce --out out/demo
 
 test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q

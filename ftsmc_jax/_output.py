@@ -40,7 +40,7 @@ def staged_output(out_dir):
         out.mkdir(exist_ok=True)
         for item in sorted(stage.iterdir()):
             target = out / item.name
-            if target.is_dir() and not item.is_dir():
+            if target.is_dir():   # a folder of an earlier run (os.replace needs it gone)
                 shutil.rmtree(target)
             os.replace(item, target)
     finally:

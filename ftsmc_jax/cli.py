@@ -1,4 +1,4 @@
-"""Command line: ``ftsmc simulate`` and ``ftsmc bounds`` (SPEC 7).
+"""Command line: ``ftsmc simulate``, ``bounds``, ``reproduce`` and ``bench`` (SPEC 7).
 
 Bad input ends with exit status 2 and one line on stderr naming the key or file and the rule
 it broke; nothing is written to ``--out`` unless the whole run succeeded.
@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("bench", help="benchmark throughput, gradients, memory and baselines "
                    "(see ftsmc bench --help)", add_help=False)
 
+    from experiments.reproduce import add_arguments as reproduce_arguments
+
+    p = sub.add_parser("reproduce", help="reproduce the paper's Section 5: figures 2-9, "
+                       "Table 1 and a report comparing them with the paper")
+    reproduce_arguments(p)
+    p.set_defaults(func=cmd_reproduce)
+
     p = sub.add_parser("bounds", help="print the fixed-time bounds of SPEC 5")
     _add_config_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -64,8 +71,8 @@ def _resolve(args):
 
 
 def cmd_bounds(args) -> int:
-    from .config import build_gains
     from .bounds import bounds_report
+    from .config import build_gains
 
     cfg = _resolve(args)
     _setup_jax()
@@ -87,6 +94,12 @@ def cmd_bounds(args) -> int:
     net = report["network"]
     print(f"  with network T3 = T2 + T1/theta  {net['T3']:.6f}   (theta = {net['theta']})")
     return 0
+
+
+def cmd_reproduce(args) -> int:
+    from experiments.reproduce import run
+
+    return run(args)
 
 
 def cmd_simulate(args) -> int:
