@@ -23,7 +23,7 @@ demo: $(STAMP)
 	$(BIN)/ftsmc reproduce --out out/demo
 
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 test-fast: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"

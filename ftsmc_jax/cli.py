@@ -49,6 +49,27 @@ def build_parser() -> argparse.ArgumentParser:
     reproduce_arguments(p)
     p.set_defaults(func=cmd_reproduce)
 
+    from experiments.montecarlo import add_arguments as montecarlo_arguments
+
+    p = sub.add_parser("montecarlo", help="robustness study over random scenarios: "
+                       "distributions, tail quantiles, failure rate (chunked, resumable)")
+    montecarlo_arguments(p)
+    p.set_defaults(func=cmd_montecarlo)
+
+    from experiments.fixed_time import add_arguments as fixed_time_arguments
+
+    p = sub.add_parser("fixed-time", help="empirical check of the fixed-time claim: settling "
+                       "and reaching times against |e0| and the bounds")
+    fixed_time_arguments(p)
+    p.set_defaults(func=cmd_fixed_time)
+
+    from tuning.cli import add_arguments as tune_arguments
+
+    p = sub.add_parser("tune", help="tune the FTSMC gains by gradient descent through the "
+                       "simulation (feasible at every iterate; resumable)")
+    tune_arguments(p)
+    p.set_defaults(func=cmd_tune)
+
     p = sub.add_parser("bounds", help="print the fixed-time bounds of SPEC 5")
     _add_config_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -98,6 +119,24 @@ def cmd_bounds(args) -> int:
 
 def cmd_reproduce(args) -> int:
     from experiments.reproduce import run
+
+    return run(args)
+
+
+def cmd_montecarlo(args) -> int:
+    from experiments.montecarlo import run
+
+    return run(args)
+
+
+def cmd_fixed_time(args) -> int:
+    from experiments.fixed_time import run
+
+    return run(args)
+
+
+def cmd_tune(args) -> int:
+    from tuning.cli import run
 
     return run(args)
 
@@ -172,11 +211,12 @@ def main(argv=None) -> int:
     try:
         args = parser.parse_args(argv)
         return args.func(args)
-    except (UsageError, ConfigError, NotADirectoryError) as exc:
+    except (UsageError, ConfigError, NotADirectoryError, TimeoutError) as exc:
         print(f"ftsmc: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("ftsmc: interrupted; nothing written", file=sys.stderr)
+        print("ftsmc: interrupted; no partial results written (montecarlo and tune keep "
+              "their finished chunks or steps: add --resume to continue)", file=sys.stderr)
         return 130
 
 

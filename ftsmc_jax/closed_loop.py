@@ -9,16 +9,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._powers import abs_pow, sig_pow
+from ._powers import sig_pow
 from ._pytree import pytree_dataclass
 from .arm import Arm, arm_terms
 from .controllers import NTSMCGains, fixed_time_torque, ntsmc_torque
 from .forces import ForceParams, external_force
 from .network import (RBFNetwork, adaptive_law, disturbance_estimate, network_input,
                       rbf_basis)
-from .plant import PlantErrors, composite_disturbance, true_acceleration
+from .plant import PlantErrors, composite_disturbance, solve_small, true_acceleration
 from .reference import Reference, reference
-from .surface import Gains, commanded_error_acceleration, sliding_surface
+from .surface import (Gains, regular_error_acceleration, singular_error_acceleration,
+                      sliding_surface)
 
 
 @pytree_dataclass(static=("controller", "acceleration", "dynamics", "torque_limited"))
@@ -93,8 +94,18 @@ def initial_state(system: System, scenario: Scenario) -> LoopState:
                      W=jnp.zeros((n, nodes), scenario.q0.dtype))
 
 
-def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):
-    """Time derivative of the loop state, and the signals at (t, x)."""
+@pytree_dataclass
+class _AccelerationParts:
+    """q'' split for the surface chart: ``regular`` (everything but the singular term),
+    ``singular_command`` (``M0 s``, the singular part of the commanded torque, whether or not
+    it is clipped), ``unclipped`` ((n,) 1.0 where the torque is not clipped)."""
+
+    regular: jax.Array
+    singular_command: jax.Array
+    unclipped: jax.Array
+
+
+def _loop(system: System, scenario: Scenario, t, x: LoopState):
     qd, dqd, ddqd = reference(system.reference, t)
     e, de = x.q - qd, x.dq - dqd
     nominal = arm_terms(system.arm, x.q, x.dq, system.dynamics)
@@ -105,25 +116,47 @@ def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):
     w_hat = zero
 
     if system.controller == "ntsmc":
-        tau, S = ntsmc_torque(system.ntsmc, nominal, e, de, x.dq, ddqd)
+        tau_regular, S = ntsmc_torque(system.ntsmc, nominal, e, de, x.dq, ddqd)
+        tau_singular = zero
     else:
-        S = sliding_surface(system.gains, e, de)
-        v = commanded_error_acceleration(system.gains, e, de, S)
+        g = system.gains
+        S = sliding_surface(g, e, de)
+        v_regular = regular_error_acceleration(g, e, de, S)
+        v_singular = singular_error_acceleration(g, e, de)
         if system.controller == "ftsmc-rbf":
             # e'' is not measured: the network sees the filtered estimate (default) or v.
+            v = v_regular + v_singular
             dde = filtered_acc - ddqd if system.acceleration == "filtered" else v
             psi = rbf_basis(system.network, network_input(x.q, e, de, dde))
             w_hat = disturbance_estimate(x.W, psi)
             dW = adaptive_law(system.network, x.W, psi, S, nominal.M)
-        tau = fixed_time_torque(nominal, x.dq, ddqd, v, w_hat)
+        # Law (11)/(20) with v split in two: tau = tau_regular + M0 v_singular. The two parts
+        # stay separate all the way to q'' so that the chart cancels the singular one
+        # exactly (in value and in derivatives: never as a difference of two huge numbers).
+        tau_regular = fixed_time_torque(nominal, x.dq, ddqd, v_regular, w_hat)
+        tau_singular = nominal.M @ v_singular
 
+    singular_command = tau_singular
+    tau = tau_regular + tau_singular
+    unclipped = jnp.ones_like(tau)
     if system.torque_limited:
+        unclipped = (jnp.abs(tau) < system.torque_limit).astype(tau.dtype)
         tau = jnp.clip(tau, -system.torque_limit, system.torque_limit)
-    ddq = true_acceleration(nominal, scenario.errors, x.dq, tau, force)
+        tau_regular = jnp.where(unclipped > 0, tau_regular, tau)
+        tau_singular = unclipped * tau_singular
+    ddq_regular = true_acceleration(nominal, scenario.errors, x.dq, tau_regular, force)
+    ddq = ddq_regular + solve_small(nominal.M, tau_singular) / (1 + scenario.errors.mass)
     w = composite_disturbance(nominal, scenario.errors, x.dq, ddq, force)
     dx = LoopState(q=x.dq, dq=ddq, z=filtered_acc, W=dW)
     out = Outputs(q=x.q, dq=x.dq, q_ref=qd, e=e, de=de, tau=tau, S=S, disturbance=w,
                   disturbance_estimate=w_hat)
+    return dx, out, _AccelerationParts(regular=ddq_regular, singular_command=singular_command,
+                                       unclipped=unclipped)
+
+
+def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):
+    """Time derivative of the loop state, and the signals at (t, x)."""
+    dx, out, _ = _loop(system, scenario, t, x)
     return dx, out
 
 
@@ -136,25 +169,59 @@ def closed_loop_rhs(system: System, scenario: Scenario, t, x: LoopState):
 # ``gamma = 1/(1 + dM)`` whenever the torque is not clipped. Integrating
 # ``p = q' + gamma k2 sig(e)^a1`` instead of q' removes it: ``p'`` is Hoelder-continuous. The
 # chart is exact (q' is recovered from p and q), so this is the same ODE in other coordinates.
-def chart_gamma(system: System, scenario: Scenario, previous_torque):
-    """The coefficient of the chart for the coming step (0: plain coordinates)."""
+#
+# With a torque limit the singular part reaches q'' only through the joints whose torque is
+# not clipped: it is ``Gamma(q) s`` with ``Gamma = gamma M0^-1 P M0``, ``P = diag(unclipped)``
+# (``s = -k2 a1 |e|^(a1-1) e'``), so the chart becomes ``p = q' + Gamma(q) k2 sig(e)^a1`` and
+# ``p' = q'' + Gamma k2 a1 |e|^(a1-1) e' + Gamma'(q; q') k2 sig(e)^a1``. P is chosen from the
+# torque at the start of each step (all ones: the scalar chart; all zeros: plain coordinates).
+def chart_gamma(system: System, scenario: Scenario, torque):
+    """The chart for the coming step: the scalar ``gamma`` without a torque limit; with one,
+    the (n,) mask of joints whose ``torque`` (at the step's start) is not clipped, times
+    gamma."""
     gamma = 1 / (1 + scenario.errors.mass)
     if system.torque_limited:
-        clipped = jnp.any(jnp.abs(previous_torque) >= system.torque_limit)
-        gamma = jnp.where(clipped, jnp.zeros_like(gamma), gamma)
+        return gamma * (jnp.abs(torque) < system.torque_limit).astype(torque.dtype)
     return gamma
 
 
-def chart_offset(system: System, t, q, gamma):
-    """``gamma k2 sig(e)^a1``: p = q' + offset."""
+def _chart_matrix(system: System, q, chart):
+    """``Gamma(q) = M0(q)^-1 diag(chart) M0(q)`` (chart: gamma-scaled unclipped mask)."""
+    M0 = arm_terms(system.arm, q, jnp.zeros_like(q), system.dynamics).M
+    return jnp.linalg.solve(M0, chart[:, None] * M0)
+
+
+def _base(system: System, t, q):
     qd, _, _ = reference(system.reference, t)
-    return gamma * system.gains.k2 * sig_pow(q - qd, system.gains.alpha1)
+    return system.gains.k2 * sig_pow(q - qd, system.gains.alpha1)
 
 
-def chart_rhs(system: System, scenario: Scenario, gamma, t, y: LoopState):
-    """:func:`closed_loop_rhs` in the surface chart (``y.dq`` holds p)."""
-    x = y.replace(dq=y.dq - chart_offset(system, t, y.q, gamma))
-    dx, out = closed_loop_rhs(system, scenario, t, x)
-    g = system.gains
-    dp = dx.dq + gamma * g.k2 * g.alpha1 * abs_pow(out.e, g.alpha1 - 1) * out.de
+def chart_offset(system: System, t, q, chart):
+    """``Gamma(q) k2 sig(e)^a1`` (``gamma k2 sig(e)^a1`` without a limit): p = q' + offset."""
+    if system.torque_limited:
+        return _chart_matrix(system, q, chart) @ _base(system, t, q)
+    return chart * _base(system, t, q)
+
+
+def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
+    """:func:`closed_loop_rhs` in the surface chart (``y.dq`` holds p).
+
+    ``p' = q''_regular + Gamma'(q; q') k2 sig(e)^a1 + residual``: the singular part of q'' and
+    the chart's correction cancel exactly and are never formed; ``residual`` is the singular
+    part on joints whose clipping changed since the step began (zero otherwise)."""
+    if not system.torque_limited:
+        x = y.replace(dq=y.dq - chart_offset(system, t, y.q, chart))
+        dx, out, parts = _loop(system, scenario, t, x)
+        return dx.replace(dq=parts.regular), out
+    base = _base(system, t, y.q)
+    Gamma = _chart_matrix(system, y.q, chart)
+    x = y.replace(dq=y.dq - Gamma @ base)
+    dx, out, parts = _loop(system, scenario, t, x)
+    _, dGamma = jax.jvp(lambda qq: _chart_matrix(system, qq, chart), (y.q,), (x.dq,))
+    gamma = 1 / (1 + scenario.errors.mass)
+    changed = gamma * parts.unclipped - chart     # 0 unless a joint's clipping changed
+    M0 = arm_terms(system.arm, y.q, jnp.zeros_like(y.q), system.dynamics).M
+    residual = jnp.linalg.solve(M0, jnp.where(changed != 0, changed * parts.singular_command,
+                                              0.0))
+    dp = parts.regular + dGamma @ base + residual
     return dx.replace(dq=dp), out

@@ -9,7 +9,8 @@ Definitions (the paper does not define rise and settling time for a tracking err
   band; 0 if it never leaves it;
 * steady-state error ``e_ss``: mean ``|e_i|`` over the final window of length
   ``min(steady_window, t_final / 4)`` (10 s of the paper's 40 s);
-* ISE ``int e_i^2 dt`` and IAE ``int |e_i| dt`` over the whole horizon;
+* ISE ``int e_i^2 dt`` and IAE ``int |e_i| dt`` over the whole horizon; torque effort
+  ``int tau_i^2 dt``;
 * peak ``|tau_i|`` and torque total variation ``sum |tau_i(t_{k+1}) - tau_i(t_k)|``
   (chattering; grows with the number of sign reversals);
 * reaching time: first time ``|S_i| <= reaching_band``; inf if never;
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
 
-METRIC_NAMES = ("rise_time", "settling_time", "steady_state_error", "ise", "iae",
+METRIC_NAMES = ("rise_time", "settling_time", "steady_state_error", "ise", "iae", "effort",
                 "peak_torque", "torque_variation", "reaching_time", "convergence_time")
 
 
@@ -41,6 +42,9 @@ class MetricConfig:
     convergence_band: float = 1e-3
     reaching_band: float = 1e-5
     steady_window: float = 10.0
+    # torque_excess integrates (|tau| - torque_ceiling)_+^2: a smooth penalty for a torque
+    # limit that the loop itself does not clip (used by the tuner; inf: always 0)
+    torque_ceiling: float = float("inf")
 
     def steady_start(self, t_final: float) -> float:
         return t_final - min(self.steady_window, t_final / 4)
@@ -53,6 +57,8 @@ class MetricAccumulator:
     e0: jax.Array
     ise: jax.Array
     iae: jax.Array
+    effort: jax.Array
+    torque_excess: jax.Array
     steady_abs: jax.Array
     peak_torque: jax.Array
     torque_variation: jax.Array
@@ -73,18 +79,21 @@ class Metrics:
     steady_state_error: jax.Array
     ise: jax.Array
     iae: jax.Array
+    effort: jax.Array
     peak_torque: jax.Array
     torque_variation: jax.Array
     reaching_time: jax.Array
     convergence_time: jax.Array
     diverged: jax.Array
+    torque_excess: jax.Array
 
 
 def metrics_init(out0) -> MetricAccumulator:
     """Start from the signals at t = 0 (they give |e(0)| and the first torque)."""
     zero = jnp.zeros_like(out0.e)
     inf = jnp.full_like(zero, jnp.inf)
-    return MetricAccumulator(e0=jnp.abs(out0.e), ise=zero, iae=zero, steady_abs=zero,
+    return MetricAccumulator(e0=jnp.abs(out0.e), ise=zero, iae=zero, effort=zero,
+                             torque_excess=zero, steady_abs=zero,
                              peak_torque=zero, torque_variation=zero,
                              previous_torque=out0.tau,
                              rise_time=inf, settling_time=zero, reaching_time=inf,
@@ -107,6 +116,10 @@ def metrics_update(cfg: MetricConfig, steady_start, acc: MetricAccumulator, t, h
         e0=acc.e0,
         ise=acc.ise + h * out.e**2,
         iae=acc.iae + h * abs_e,
+        effort=acc.effort + h * out.tau**2,
+        torque_excess=(acc.torque_excess if cfg.torque_ceiling == float("inf") else
+                       acc.torque_excess
+                       + h * jnp.maximum(abs_tau - cfg.torque_ceiling, 0.0) ** 2),
         steady_abs=acc.steady_abs + in_window * h * abs_e,
         peak_torque=jnp.maximum(acc.peak_torque, abs_tau),
         torque_variation=acc.torque_variation + jnp.abs(out.tau - acc.previous_torque),
@@ -124,9 +137,10 @@ def metrics_update(cfg: MetricConfig, steady_start, acc: MetricAccumulator, t, h
 def metrics_finalize(acc: MetricAccumulator, steady_start, t_final) -> Metrics:
     return Metrics(rise_time=acc.rise_time, settling_time=acc.settling_time,
                    steady_state_error=acc.steady_abs / (t_final - steady_start),
-                   ise=acc.ise, iae=acc.iae, peak_torque=acc.peak_torque,
+                   ise=acc.ise, iae=acc.iae, effort=acc.effort, peak_torque=acc.peak_torque,
                    torque_variation=acc.torque_variation, reaching_time=acc.reaching_time,
-                   convergence_time=acc.convergence_time, diverged=~acc.finite)
+                   convergence_time=acc.convergence_time, diverged=~acc.finite,
+                   torque_excess=acc.torque_excess)
 
 
 def metrics_from_samples(cfg: MetricConfig, t, outputs) -> Metrics:

@@ -66,7 +66,9 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
             if system.controller == "ntsmc":
                 x1, out = rk4_step(fun, t, x, h)
             else:   # integrate in the surface chart (see closed_loop.chart_rhs)
-                gamma = chart_gamma(system, scenario, acc.previous_torque)
+                # with a torque limit the chart depends on which torques are clipped now
+                torque = (fun(t, x)[1].tau if system.torque_limited else None)
+                gamma = chart_gamma(system, scenario, torque)
                 y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
                 y1, out = rk4_step(lambda s, v: chart_rhs(system, scenario, gamma, s, v),
                                    t, y, h)

@@ -48,6 +48,19 @@ def surface_rate_without_acceleration(g: Gains, e, de):
             + g.k3 * g.beta1 * abs_pow(e, g.beta1 - 1) * de)
 
 
+def singular_error_acceleration(g: Gains, e, de):
+    """The part of ``v`` (10) that is unbounded where an error component crosses zero:
+    ``-k2 a1 |e|^(a1-1) e'``. The rollout's surface chart removes it from the integrated
+    variables exactly, so it is kept apart from the rest (see ``closed_loop``)."""
+    return -g.k2 * g.alpha1 * abs_pow(e, g.alpha1 - 1) * de
+
+
+def regular_error_acceleration(g: Gains, e, de, S):
+    """``v`` (10) without its singular part:
+    ``-k4 sig(S)^a2 - k5 sig(S)^b2 - k1 e' - k3 b1 |e|^(b1-1) e'``."""
+    return reaching_law(g, S) - g.k1 * de - g.k3 * g.beta1 * abs_pow(e, g.beta1 - 1) * de
+
+
 def commanded_error_acceleration(g: Gains, e, de, S):
     """``v``, the ``e''`` that makes (10) equal the reaching law (9):
     ``v = -k4 sig(S)^a2 - k5 sig(S)^b2 - k1 e' - k2 a1 |e|^(a1-1) e' - k3 b1 |e|^(b1-1) e'``.

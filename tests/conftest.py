@@ -1,8 +1,24 @@
 """Test configuration: float64 and strict dtype promotion, chosen here (the library never flips
-global flags at import)."""
+global flags at import), and one persistent compilation cache for the whole session.
+
+JIT compilation dominates the suite on two cores, and many tests (and the subprocesses that
+the Monte Carlo and command-line tests start) compile the same programs: the cache lives in a
+fresh temporary folder per session (set ``FTSMC_TEST_CACHE`` to keep one), inherited by
+subprocesses through the environment. Results do not depend on it: a cached executable is
+the same program.
+"""
 import os
+import tempfile
 
 import jax
+
+_cache = os.environ.get("FTSMC_TEST_CACHE") or tempfile.mkdtemp(prefix="ftsmc-jit-cache-")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+jax.config.update("jax_compilation_cache_dir", _cache)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_dtype_promotion", "strict")

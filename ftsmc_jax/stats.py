@@ -1,0 +1,55 @@
+"""Summary statistics with 95 % confidence intervals for Monte Carlo results (numpy).
+
+* mean: normal approximation, ``mean +- 1.96 std / sqrt(n)``;
+* quantile q: distribution-free interval from order statistics, ranks
+  ``n q -+ 1.96 sqrt(n q (1 - q))`` (normal approximation of the binomial), clipped to the
+  sample; with few samples the upper end of a high quantile is the maximum (and says so by
+  being equal to it);
+* a rate (e.g. failures): Wilson score interval.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+Z95 = 1.959963984540054
+QUANTILES = (0.5, 0.9, 0.99, 0.999)
+
+
+def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def quantile_interval(sorted_x: np.ndarray, q: float, z: float = Z95) -> tuple[float, float]:
+    n = sorted_x.shape[0]
+    half = z * math.sqrt(n * q * (1 - q))
+    lo = int(max(0, math.floor(n * q - half)))
+    hi = int(min(n - 1, math.ceil(n * q + half)))
+    return (float(sorted_x[lo]), float(sorted_x[hi]))
+
+
+def describe(x) -> dict:
+    """Mean, std, quantiles and max of the finite values of ``x``, each with its interval;
+    ``n`` (finite values used) and ``n_infinite`` (e.g. a time never reached)."""
+    x = np.asarray(x, np.float64).ravel()
+    finite = np.sort(x[np.isfinite(x)])
+    n = int(finite.size)
+    out = {"n": n, "n_infinite": int(np.sum(np.isinf(x)))}
+    if n == 0:
+        return out
+    mean = float(np.mean(finite))
+    std = float(np.std(finite, ddof=1)) if n > 1 else 0.0
+    half = Z95 * std / math.sqrt(n)
+    out.update(mean=mean, mean_ci=[mean - half, mean + half], std=std,
+               max=float(finite[-1]), min=float(finite[0]))
+    for q in QUANTILES:
+        value = float(np.quantile(finite, q, method="inverted_cdf"))
+        out[f"q{q:g}"] = value
+        out[f"q{q:g}_ci"] = list(quantile_interval(finite, q))
+    return out

@@ -1,0 +1,73 @@
+"""``ftsmc fixed-time``: on the ideal plant the fixed-time law's measured times respect the
+exact bounds (and the reaching time equals the exact integral of (9) from each run's own
+S(0)); ntsmc's settling time grows with |e0|; the summary states the comparison with T3."""
+import json
+
+import numpy as np
+import pytest
+
+from experiments.fixed_time import log_log_slope
+from ftsmc_jax.cli import main
+
+ARGS = ["fixed-time", "--n", "10", "--e0-min", "0.01", "--e0-max", "3", "--t-final", "1.5",
+        "--controllers", "ftsmc", "ntsmc"]
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ft") / "study"
+    assert main([*ARGS, "--out", str(out)]) == 0
+    assert (out / "fixed_time.png").stat().st_size > 1000
+    return json.loads((out / "fixed_time.json").read_text())
+
+
+def test_ideal_plant_respects_the_exact_bounds(result):
+    r = result["runs"]["ftsmc/ideal"]
+    t1 = np.array(result["bounds"]["exact_T1"])
+    t12 = np.array(result["bounds"]["exact_T1_plus_T2"])
+    reach = np.array(r["reaching_time"], float)
+    settle = np.array(r["settling_time"], float)
+    assert r["diverged"] == 0 and r["never_reached"] == 0
+    assert np.all(reach <= t1)                      # no reaching time exceeds T1*
+    assert np.all(reach.max(axis=0) >= 0.9 * t1)    # the largest starts come close to it
+    assert np.all(settle <= t12)                    # nor a settling time T1* + T2*
+    # |e0| reaches 3 rad in the study
+    assert max(result["magnitudes"]) == pytest.approx(3.0)
+
+
+def test_reaching_time_equals_the_exact_integral(result):
+    r = result["runs"]["ftsmc/ideal"]
+    # the grid resolves the event to one step (dt = 5e-5 s)
+    assert r["exact_prediction_error"] < 1.5e-4
+    pred = np.array(r["exact_reaching_prediction"])
+    assert np.all(pred > 0)
+
+
+def test_ntsmc_settling_time_grows_with_the_initial_error(result):
+    sl = result["runs"]["ntsmc/ideal"]["settling_slope"]
+    assert sl["slope"] > 0 and sl["ci95"][0] > 0
+
+
+def test_summary_states_the_comparison_with_T3(result):
+    T3 = result["bounds"]["paper_T3"]
+    for key, line in zip(result["runs"], result["summary"]):
+        r = result["runs"][key]
+        assert f"{T3:.3f}" in line
+        within = r["sup_settling_time"] <= T3 and r["not_settled"] == 0
+        assert ("NOT within" not in line) is within
+
+
+def test_log_log_slope_of_a_power_law():
+    x = np.geomspace(0.01, 3, 12)
+    s = log_log_slope(x, 2.0 * x**0.7)
+    assert s["slope"] == pytest.approx(0.7, rel=1e-12) and s["stderr"] < 1e-12
+
+
+@pytest.mark.parametrize("bad, where", [(["--e0-min", "1", "--e0-max", "0.5"], "--e0-max"),
+                                        (["--controllers", "pid"], "--controllers"),
+                                        (["--n", "1"], "--n")])
+def test_bad_options(bad, where, tmp_path, capsys):
+    assert main(["fixed-time", "--out", str(tmp_path / "x"), *bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and where in err[0]
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,194 @@
+"""``ftsmc montecarlo``: results independent of chunking, devices and processes (byte for
+byte), a real kill followed by ``--resume``, the statistics, the scenario distribution and
+bad options."""
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftsmc_jax.cli import main
+from ftsmc_jax.config import build_setup, resolve_config
+from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+from ftsmc_jax.stats import describe, quantile_interval, wilson_interval
+
+N = 24
+STUDY = ["montecarlo", "--n", str(N), "--seed", "3", "--t-final", "0.05"]
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _files(folder):
+    return {name: (folder / name).read_bytes() for name in ("scenarios.csv", "summary.json")}
+
+
+def _subprocess(args, devices=1, **kw):
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    return subprocess.Popen([sys.executable, "-m", "ftsmc_jax", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mc") / "one_chunk"
+    assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_writes_results_and_figures(reference):
+    lines = (reference / "scenarios.csv").read_text().splitlines()
+    assert len(lines) == N + 1
+    header = lines[0].split(",")
+    for col in ("index", "e0_1", "de0_2", "force_amplitude", "mass_error", "settling_time_1",
+                "steady_state_error_2", "peak_torque_1", "diverged", "failed"):
+        assert col in header
+    assert [int(ln.split(",")[0]) for ln in lines[1:]] == list(range(N))
+    summary = json.loads((reference / "summary.json").read_text())
+    assert summary["n"] == N
+    st = summary["metrics"]["settling_time"]["joint_1"]
+    for key in ("mean", "mean_ci", "std", "q0.5", "q0.9", "q0.99", "q0.999", "max", "q0.9_ci"):
+        assert key in st
+    assert 0 <= summary["failure"]["rate"] <= 1
+    for name in ("distributions.png", "settling_vs_e0.png", "trajectories.png"):
+        assert (reference / name).stat().st_size > 1000
+
+
+def test_chunk_size_does_not_change_the_results(reference, tmp_path):
+    out = tmp_path / "chunks_of_5"
+    assert main([*STUDY, "--chunk", "5", "--keep", "0", "--out", str(out)]) == 0
+    assert len(list((out / "chunks").glob("chunk_*.npz"))) == 5
+    assert _files(out) == _files(reference)
+
+
+def test_four_devices_give_the_same_bytes(reference, tmp_path):
+    out = tmp_path / "four_devices"
+    p = _subprocess([*STUDY, "--chunk", "8", "--keep", "0", "--out", str(out)], devices=4)
+    _, err = p.communicate(timeout=600)
+    assert p.returncode == 0, err.decode()
+    assert "on 4 device(s)" in err.decode()
+    assert _files(out) == _files(reference)
+
+
+def test_kill_then_resume_gives_the_same_bytes(reference, tmp_path):
+    out = tmp_path / "killed"
+    args = [*STUDY, "--chunk", "3", "--keep", "0", "--out", str(out)]
+    p = _subprocess(args)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and p.poll() is None:
+        if len(list((out / "chunks").glob("chunk_*.npz"))) >= 2:
+            break
+        time.sleep(0.05)
+    assert p.poll() is None, "the run ended before it could be killed"
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = len(list((out / "chunks").glob("chunk_*.npz")))
+    assert 2 <= done < 8 and not (out / "scenarios.csv").exists()
+    # without --resume the folder is refused, untouched
+    assert main(args) == 2
+    assert main([*args, "--resume"]) == 0
+    assert _files(out) == _files(reference)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_share_one_study(reference, tmp_path):
+    out = tmp_path / "two_processes"
+    common = [*STUDY, "--chunk", "4", "--keep", "0", "--out", str(out), "--num-processes",
+              "2", "--coordinator", f"127.0.0.1:{_free_port()}"]
+    procs = [_subprocess([*common, "--process-id", str(i)]) for i in (0, 1)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err.decode()
+    assert _files(out) == _files(reference)
+
+
+@pytest.mark.parametrize("bad, where", [
+    (["--n", "-3"], "--n"),
+    (["--force", "gusts"], "--force"),
+    (["--plant-error", "0.5", "0.1"], "--plant-error"),
+    (["--e0", "nan"], "--e0"),
+    (["--chunk", "0"], "--chunk"),
+    (["--process-id", "2", "--num-processes", "2"], "--process-id"),
+])
+def test_bad_options_end_with_status_2(bad, where, tmp_path, capsys):
+    out = tmp_path / "never"
+    args = ["montecarlo", "--n", "4", "--out", str(out)]
+    # later options win in argparse, so the bad value replaces the good one
+    assert main([*args, *bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and where in err[0]
+    assert not out.exists()
+
+
+def test_resume_refuses_a_changed_study(reference, capsys):
+    assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--out", str(reference),
+                 "--resume", "--set", "controller.k1=[40, 20]"]) == 2
+    assert "'config'" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------- pieces
+def test_wilson_interval_closed_forms():
+    z = 1.959963984540054
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(z * z / (10 + z * z), rel=1e-12)
+    lo, hi = wilson_interval(5, 10)
+    assert lo + hi == pytest.approx(1.0, rel=1e-12)     # symmetric about 1/2
+
+
+def test_describe_matches_numpy_and_brackets_quantiles():
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal(20000)
+    d = describe(np.concatenate([x, [np.inf]]))
+    assert d["n"] == 20000 and d["n_infinite"] == 1
+    assert d["mean"] == pytest.approx(x.mean(), rel=1e-12)
+    assert d["std"] == pytest.approx(x.std(ddof=1), rel=1e-12)
+    # the standard normal's 0.9 quantile (1.2816) lies in the interval of the 0.9 quantile
+    lo, hi = d["q0.9_ci"]
+    assert lo <= 1.2815515655446004 <= hi and hi - lo < 0.1
+    assert quantile_interval(np.sort(x[:10]), 0.999)[1] == np.sort(x[:10])[-1]
+
+
+@pytest.fixture(scope="module")
+def system():
+    return build_setup(resolve_config()).system
+
+
+@pytest.mark.parametrize("region", ["ball", "box"])
+def test_draws_fill_the_region(system, region):
+    dist = ScenarioDistribution(region=region, e0=0.3, de0=2.0, force_amplitude=(0.1, 0.2),
+                                plant_error=(-0.1, 0.3))
+    _, d = jax.vmap(lambda i: draw_scenario(dist, system, 7, i))(jnp.arange(4000))
+    e0, de0 = np.asarray(d.e0), np.asarray(d.de0)
+    if region == "ball":
+        r = np.linalg.norm(e0, axis=1)
+        assert r.max() <= 0.3 + 1e-12 and np.linalg.norm(de0, axis=1).max() <= 2.0 + 1e-12
+        # uniform in the disc: P(r < R/2) = 1/4 (4000 draws: 3 sigma = 0.02)
+        assert abs(np.mean(r < 0.15) - 0.25) < 0.025
+    else:
+        assert np.abs(e0).max() <= 0.3 and np.abs(e0).max() > 0.29
+    fa = np.asarray(d.force_amplitude)
+    assert fa.min() >= 0.1 and fa.max() <= 0.2
+    assert np.asarray(d.mass_error).min() >= -0.1 and np.asarray(d.gravity_error).max() <= 0.3
+
+
+def test_a_draw_depends_only_on_seed_and_index(system):
+    dist = ScenarioDistribution()
+    batch, _ = jax.vmap(lambda i: draw_scenario(dist, system, 5, i))(jnp.arange(10))
+    alone, _ = draw_scenario(dist, system, 5, 7)
+    for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(batch)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[7])
+    other, _ = draw_scenario(dist, system, 6, 7)
+    assert not math.isclose(float(other.q0[0]), float(alone.q0[0]))

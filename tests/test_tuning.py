@@ -1,0 +1,164 @@
+"""The gain tuner: feasibility by construction, the budget, gradients against central
+differences, the command's files, and an interrupted run resumed to the identical history."""
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftsmc_jax.cli import main
+from ftsmc_jax.config import build_setup, resolve_config
+from tuning.parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_FLOOR, Parametrization, RawGains,
+                                enforce_budget, feasible_gains, joint_bound)
+
+TUNE = ["tune", "--steps", "4", "--batch", "2", "--t-final", "0.03", "--val-every", "2",
+        "--held-out", "1", "--baseline", "2"]
+
+
+@pytest.fixture(scope="module")
+def paper_gains():
+    return build_setup(resolve_config()).system.gains
+
+
+def _random_raw(key, g0, scale):
+    leaves, treedef = jax.tree_util.tree_flatten(g0)
+    keys = jax.random.split(key, len(leaves))
+    return jax.tree_util.tree_unflatten(
+        treedef, [scale * jax.random.normal(k, x.shape, x.dtype) for k, x in zip(keys, leaves)])
+
+
+@pytest.mark.parametrize("kind", ["paper", "exact"])
+def test_every_parameter_maps_to_feasible_gains_within_budget(paper_gains, kind):
+    param = Parametrization(paper_gains)
+    budget = 0.5
+    for i in range(20):
+        u = RawGains(**vars(_random_raw(jax.random.PRNGKey(i), paper_gains, 6.0)))
+        g = feasible_gains(param, u, budget, kind)
+        for k in ("k1", "k2", "k3", "k4", "k5"):
+            assert np.all(np.asarray(getattr(g, k)) >= K_FLOOR)
+        for a in ("alpha1", "alpha2"):
+            assert ALPHA_MARGIN <= float(getattr(g, a)) <= 1 - ALPHA_MARGIN
+        for b in ("beta1", "beta2"):
+            assert float(getattr(g, b)) >= 1 + BETA_FLOOR
+        assert np.all(np.asarray(joint_bound(g, kind)) <= budget * (1 + 1e-12))
+
+
+def test_budget_scaling_is_exact_and_idle_when_met(paper_gains):
+    T = np.asarray(joint_bound(paper_gains))
+    g = enforce_budget(paper_gains, 0.5)
+    # joint 1 (T = 0.829 s) lands on the budget, joint 2 (0.468 s) is left alone
+    np.testing.assert_allclose(np.asarray(joint_bound(g)), [0.5, T[1]], rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(g.k1)[1], np.asarray(paper_gains.k1)[1])
+    np.testing.assert_array_equal(np.asarray(enforce_budget(paper_gains, 10.0).k5),
+                                  np.asarray(paper_gains.k5))
+
+
+def test_parametrization_round_trip(paper_gains):
+    param = Parametrization(paper_gains)
+    g = param.gains(param.raw(paper_gains))
+    for k in ("k1", "k5", "alpha1", "beta2"):
+        np.testing.assert_allclose(np.asarray(getattr(g, k)), np.asarray(getattr(paper_gains, k)),
+                                   rtol=1e-12)
+
+
+def _history(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "run"
+    assert main([*TUNE, "--out", str(out)]) == 0
+    return out
+
+
+def test_history_iterates_are_feasible_and_within_budget(tuned):
+    rows = _history(tuned / "history.csv")
+    assert len(rows) == 4
+    report = json.loads((tuned / "report.json").read_text())
+    budget = report["budget"]
+    assert budget == pytest.approx(0.829176, abs=1e-6)     # the paper's T0 by default
+    for r in rows:
+        for j in (1, 2):
+            for k in ("k1", "k2", "k3", "k4", "k5"):
+                assert float(r[f"{k}_{j}"]) > 0
+        assert 0 < float(r["alpha1"]) < 1 and 0 < float(r["alpha2"]) < 1
+        assert float(r["beta1"]) > 1 and float(r["beta2"]) > 1
+        assert float(r["bound"]) <= budget * (1 + 1e-12)
+    header = list(rows[0])
+    assert header[:11] == ["step", "k1_1", "k1_2", "k2_1", "k2_2", "k3_1", "k3_2", "k4_1",
+                           "k4_2", "k5_1", "k5_2"]
+    for key in ("initial", "tuned", "random_search"):
+        assert np.isfinite(report["held_out_cost"][key])
+    for name in ("loss.png", "gains.png", "tracking.png"):
+        assert (tuned / name).stat().st_size > 1000
+
+
+def test_gains_toml_is_a_usable_configuration(tuned):
+    cfg = resolve_config(tuned / "gains.toml")
+    rows = _history(tuned / "history.csv")
+    report = json.loads((tuned / "report.json").read_text())
+    assert cfg["controller"]["k1"][0] == pytest.approx(report["gains"]["tuned"]["k1_1"])
+    assert cfg["controller"]["torque_limit"] == 50.0
+    assert len(rows) == report["steps_run"]
+
+
+def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monkeypatch):
+    import tuning.tuner as tuner_module
+
+    out = tmp_path / "interrupted"
+    real_save = tuner_module.Tuner.save
+
+    def save_then_stop(self, state, path):
+        real_save(self, state, path)
+        if state["step"] == 2:
+            raise KeyboardInterrupt     # what Ctrl-C does between two steps
+
+    monkeypatch.setattr(tuner_module.Tuner, "save", save_then_stop)
+    assert main([*TUNE, "--out", str(out)]) == 130
+    monkeypatch.setattr(tuner_module.Tuner, "save", real_save)
+    assert len(_history(out / "history.csv")) == 2
+    assert main([*TUNE, "--out", str(out)]) == 2          # refused without --resume
+    assert main([*TUNE, "--out", str(out), "--resume"]) == 0
+    assert (out / "history.csv").read_text() == (tuned / "history.csv").read_text()
+
+
+@pytest.mark.parametrize("bad, where", [(["--steps", "0"], "--steps"),
+                                        (["--budget", "-1"], "--budget"),
+                                        (["--bound", "loose"], "--bound"),
+                                        (["--lr", "nan"], "--lr")])
+def test_bad_options(bad, where, tmp_path, capsys):
+    assert main(["tune", "--out", str(tmp_path / "x"), *bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and where in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_tuner_gradient_matches_central_differences(tuned):
+    """The tuner's own value_and_grad (the program ``ftsmc tune`` runs: parametrization,
+    budget scaling, the surrogate loop with the torque penalty, the batch mean) against
+    central differences along random directions, float64. Built from the same arguments as
+    the ``tuned`` run, so its compiled program comes from the session's cache."""
+    from ftsmc_jax.cli import build_parser
+    from tuning.cli import build_tuner, resolved_config
+
+    args = build_parser().parse_args([*TUNE, "--out", "unused"])
+    tuner, budget = build_tuner(args, resolved_config(args))
+    batch = tuner.train_batch(0)
+    u0 = jax.tree_util.tree_map(lambda a: a + 0.1, tuner.param.raw(tuner.setup.system.gains))
+    value, grad = tuner.value_and_grad(u0, batch)
+    assert np.isfinite(float(value)) and budget is not None
+    for i in range(3):
+        d = _random_raw(jax.random.PRNGKey(10 + i), u0, 1.0)
+        eps = 1e-6
+        plus = tuner.value_and_grad(jax.tree_util.tree_map(lambda a, b: a + eps * b, u0, d),
+                                    batch)[0]
+        minus = tuner.value_and_grad(jax.tree_util.tree_map(lambda a, b: a - eps * b, u0, d),
+                                     batch)[0]
+        fd = float(plus - minus) / (2 * eps)
+        ad = sum(float(jnp.sum(a * b)) for a, b in zip(jax.tree_util.tree_leaves(grad),
+                                                        jax.tree_util.tree_leaves(d)))
+        assert ad == pytest.approx(fd, rel=2e-5), (i, ad, fd)

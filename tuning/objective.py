@@ -1,0 +1,76 @@
+"""The tuning objective: mean over a batch of scenarios of a differentiable tracking cost.
+
+Per scenario: ``sum_i ISE_i + w_effort sum_i int tau_i^2 dt + w_variation sum_i TV(tau_i)``
+(integrated squared error, torque effort, torque total variation = chattering), from the
+metrics the simulator accumulates inside its scan.
+
+Torque limit. The gradient of a loop whose torque is hard-clipped is meaningless here: the
+paper's law demands ~1e7 N m at the start, the clipped torque bangs between the limits, and
+every RK4 stage that lands in the narrow unclipped band sees a stiffness far beyond the
+explicit scheme's stability (measured: reverse-mode gradients of 1e29-1e31 against central
+differences of ~1e-6). So the *gradient* is taken through the unclipped loop with an exact
+penalty ``w_limit sum_i int (|tau_i| - limit)_+^2 dt`` (``surrogate_cost``), which has the
+same value as the clipped loop wherever the torque stays within the limit; every cost that
+is *reported* (validation, held-out, the baseline's) is computed on the clipped plant. Scenarios come from a
+``ScenarioDistribution`` by index (``fold_in(seed, index)``), so a batch is reproducible from
+(seed, first index, size) alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from ftsmc_jax.rollout import make_simulator
+from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+
+
+@dataclasses.dataclass(frozen=True)
+class CostWeights:
+    effort: float = 0.0      # per (N m)^2 s
+    variation: float = 0.0   # per N m of total variation
+
+
+def scenario_batch(dist: ScenarioDistribution, system, seed: int, first: int, size: int):
+    """Scenarios ``first .. first + size - 1`` of the distribution with ``seed``."""
+    idx = jnp.arange(first, first + size, dtype=jnp.int32)
+    scenarios, _ = jax.vmap(lambda i: draw_scenario(dist, system, seed, i))(idx)
+    return scenarios
+
+
+def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = True,
+              limit_weight: float = 0.0):
+    """``cost(gains, scenarios) -> ()``: the batch mean of the per-scenario cost, with the
+    simulator of ``setup`` (grid, metrics, system; only the gains are replaced).
+    ``checkpoint`` rematerialises each step in reverse mode (the default gradient strategy:
+    ``ftsmc bench`` measured it 3.2x faster than forward mode for the 14 gain components)."""
+    sim = make_simulator(setup.grid, setup.metric_config, checkpoint=checkpoint)
+
+    def per_scenario(m):
+        c = jnp.sum(m.ise)
+        if limit_weight:
+            c = c + limit_weight * jnp.sum(m.torque_excess)
+        if weights.effort:
+            c = c + weights.effort * jnp.sum(m.effort)
+        if weights.variation:
+            c = c + weights.variation * jnp.sum(m.torque_variation)
+        return c
+
+    def cost(gains, scenarios):
+        system = setup.system.replace(gains=gains)
+        metrics = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
+        return jnp.mean(jax.vmap(per_scenario)(metrics))
+
+    return cost
+
+
+def surrogate_setup(setup):
+    """The setup whose loop does not clip the torque but whose metrics measure the torque
+    above the limit (``torque_excess``): what the gradient is taken through."""
+    if not setup.system.torque_limited:
+        return setup
+    limit = float(setup.system.torque_limit)
+    return dataclasses.replace(
+        setup, system=setup.system.replace(torque_limited=False),
+        metric_config=dataclasses.replace(setup.metric_config, torque_ceiling=limit))

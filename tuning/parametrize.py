@@ -1,0 +1,113 @@
+"""Feasible-by-construction gains: unconstrained parameters -> FTSMC gains that satisfy the
+fixed-time conditions (k > 0, 0 < alpha < 1, beta > 1) and, optionally, a settling-time
+budget, at every iterate.
+
+* ``k = K_FLOOR + k0 softplus(u)``: positive, and scaled by the starting gains ``k0`` so that
+  one optimiser step changes every gain by a similar fraction;
+* ``alpha = m + (1 - 2 m) sigmoid(u)``: inside ``(m, 1 - m)``, margin ``m = ALPHA_MARGIN``;
+* ``beta = 1 + BETA_FLOOR + (beta0 - 1) softplus(u)``: above 1 by at least the floor.
+
+Budget (``enforce_budget``): the per-joint bound ``T_i = T1_i + T2_i`` (paper (14) + (19), or
+the exact integrals T1* + T2*) scales as ``1 / c`` when all five gains of joint ``i`` scale by
+``c`` (every term of both formulas is ``1/k``-homogeneous; the log term of (19) depends only on
+``k1/k3``). Scaling joint ``i`` by ``c_i = max(1, T_i / budget)`` therefore lands exactly on
+the budget when it is exceeded and changes nothing otherwise.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ftsmc_jax._pytree import pytree_dataclass
+from ftsmc_jax.bounds import (exact_reaching_time, exact_sliding_time, paper_reaching_bound,
+                              paper_sliding_bound)
+from ftsmc_jax.surface import Gains
+
+K_FLOOR = 1e-3
+ALPHA_MARGIN = 0.02
+BETA_FLOOR = 0.02
+K_NAMES = ("k1", "k2", "k3", "k4", "k5")
+EXPONENTS = ("alpha1", "beta1", "alpha2", "beta2")
+
+
+@pytree_dataclass
+class RawGains:
+    """Unconstrained parameters, one per gain component (same shapes as ``Gains``)."""
+
+    k1: jax.Array
+    k2: jax.Array
+    k3: jax.Array
+    k4: jax.Array
+    k5: jax.Array
+    alpha1: jax.Array
+    beta1: jax.Array
+    alpha2: jax.Array
+    beta2: jax.Array
+
+
+def _inv_softplus(y):
+    return y + jnp.log(-jnp.expm1(-y))
+
+
+def _logit(p):
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+class Parametrization:
+    """The map ``RawGains -> Gains`` around reference gains ``g0`` (the start)."""
+
+    def __init__(self, g0: Gains):
+        self.g0 = g0
+
+    def gains(self, u: RawGains) -> Gains:
+        g0, sp = self.g0, jax.nn.softplus
+        ks = {k: K_FLOOR + getattr(g0, k) * sp(getattr(u, k)) for k in K_NAMES}
+        span = 1 - 2 * ALPHA_MARGIN
+        return Gains(**ks,
+                     alpha1=ALPHA_MARGIN + span * jax.nn.sigmoid(u.alpha1),
+                     alpha2=ALPHA_MARGIN + span * jax.nn.sigmoid(u.alpha2),
+                     beta1=1 + BETA_FLOOR + (g0.beta1 - 1) * sp(u.beta1),
+                     beta2=1 + BETA_FLOOR + (g0.beta2 - 1) * sp(u.beta2))
+
+    def raw(self, g: Gains) -> RawGains:
+        """The inverse: the parameters of gains ``g`` (which must be feasible)."""
+        g0 = self.g0
+        ks = {k: _inv_softplus((getattr(g, k) - K_FLOOR) / getattr(g0, k)) for k in K_NAMES}
+        span = 1 - 2 * ALPHA_MARGIN
+        return RawGains(**ks,
+                        alpha1=_logit((g.alpha1 - ALPHA_MARGIN) / span),
+                        alpha2=_logit((g.alpha2 - ALPHA_MARGIN) / span),
+                        beta1=_inv_softplus((g.beta1 - 1 - BETA_FLOOR) / (g0.beta1 - 1)),
+                        beta2=_inv_softplus((g.beta2 - 1 - BETA_FLOOR) / (g0.beta2 - 1)))
+
+
+def joint_bound(g: Gains, kind: str = "paper"):
+    """Per-joint settling-time bound ``T1_i + T2_i`` (s): the paper's formulas or the exact
+    integrals."""
+    if kind == "paper":
+        return paper_reaching_bound(g) + paper_sliding_bound(g)
+    if kind == "exact":
+        return exact_reaching_time(g) + exact_sliding_time(g)
+    raise ValueError(f"bound kind {kind!r}: expected 'paper' or 'exact'")
+
+
+def enforce_budget(g: Gains, budget, kind: str = "paper") -> Gains:
+    """Scale each joint's k1..k5 so that its bound is at most ``budget`` (see module doc)."""
+    c = jnp.maximum(1.0, joint_bound(g, kind) / budget)
+    return g.replace(**{k: getattr(g, k) * c for k in K_NAMES})
+
+
+def feasible_gains(param: Parametrization, u: RawGains, budget=None, kind="paper") -> Gains:
+    g = param.gains(u)
+    return g if budget is None else enforce_budget(g, budget, kind)
+
+
+def gain_columns(g: Gains) -> dict:
+    """``{"k1_1": ..., "k1_2": ..., ..., "alpha1": ..., "beta2": ...}`` as floats."""
+    cols = {}
+    for k in K_NAMES:
+        for j, v in enumerate(jnp.ravel(getattr(g, k))):
+            cols[f"{k}_{j + 1}"] = float(v)
+    for k in EXPONENTS:
+        cols[k] = float(getattr(g, k))
+    return cols

@@ -1,0 +1,183 @@
+"""Gradient-based gain tuning with optax, checkpointed so that a resumed run continues with
+the identical history, and a random-search baseline at the same simulation budget.
+
+One step: draw the step's training batch (fresh indices per step, or the same batch every
+step), evaluate the cost of the current feasible gains and its gradient with respect to the
+unconstrained parameters (reverse mode through the checkpointed scan), and apply
+``apply_if_finite(chain(clip_by_global_norm, adam))``. Every ``val_every`` steps the gains are
+scored on a fixed validation set; the best are kept, and the run stops early after
+``patience`` evaluations without improvement.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .objective import CostWeights, make_cost, scenario_batch, surrogate_setup
+from .parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_NAMES, Parametrization, enforce_budget,
+                          feasible_gains, gain_columns, joint_bound)
+
+# Scenario streams: disjoint seeds for training, validation and the held-out test.
+VALIDATION_SEED_OFFSET = 1_000_003
+TEST_SEED_OFFSET = 2_000_003
+
+
+@dataclasses.dataclass(frozen=True)
+class TunerOptions:
+    steps: int = 40
+    batch: int = 8
+    seed: int = 0
+    lr: float = 0.05
+    clip: float = 1.0
+    budget: float | None = None
+    bound_kind: str = "paper"
+    fresh_batches: bool = True
+    val_every: int = 5
+    val_batches: int = 2
+    patience: int = 4
+    weights: CostWeights = CostWeights()
+    limit_weight: float = 1e-3   # per (N m)^2 s above the torque limit (surrogate only)
+
+
+def make_optimizer(opts: TunerOptions):
+    return optax.apply_if_finite(
+        optax.chain(optax.clip_by_global_norm(opts.clip), optax.adam(opts.lr)),
+        max_consecutive_errors=5)
+
+
+class Tuner:
+    def __init__(self, setup, dist, opts: TunerOptions):
+        self.setup, self.dist, self.opts = setup, dist, opts
+        self.param = Parametrization(setup.system.gains)
+        # reported costs: the plant as configured (clipped torque if limited)
+        self.cost_of_gains = jax.jit(make_cost(setup, opts.weights, checkpoint=False))
+        # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
+        surrogate = make_cost(surrogate_setup(setup), opts.weights,
+                              limit_weight=opts.limit_weight if setup.system.torque_limited
+                              else 0.0)
+
+        def objective(u, scenarios):
+            g = feasible_gains(self.param, u, opts.budget, opts.bound_kind)
+            return surrogate(g, scenarios)
+
+        self.value_and_grad = jax.jit(jax.value_and_grad(objective))
+        self.optimizer = make_optimizer(opts)
+
+    # ------------------------------------------------------------------ pieces
+    def gains(self, u):
+        return feasible_gains(self.param, u, self.opts.budget, self.opts.bound_kind)
+
+    def bound(self, g) -> float:
+        return float(jnp.max(joint_bound(g, self.opts.bound_kind)))
+
+    def train_batch(self, step: int):
+        first = step * self.opts.batch if self.opts.fresh_batches else 0
+        return scenario_batch(self.dist, self.setup.system, self.opts.seed, first,
+                              self.opts.batch)
+
+    def mean_cost(self, g, seed_offset: int, batches: int) -> float:
+        """Mean cost over ``batches`` batches of the stream ``seed + seed_offset`` (batches
+        of the training size, so one compiled function serves every evaluation)."""
+        b = self.opts.batch
+        costs = [float(self.cost_of_gains(g, scenario_batch(
+            self.dist, self.setup.system, self.opts.seed + seed_offset, k * b, b)))
+            for k in range(batches)]
+        return float(np.mean(costs))
+
+    # ------------------------------------------------------------------ state
+    def initial_state(self):
+        u = self.param.raw(self.setup.system.gains)
+        with jax.numpy_dtype_promotion("standard"):
+            opt_state = self.optimizer.init(u)
+        return {"step": 0, "u": u, "opt_state": opt_state, "history": [],
+                "best_val": None, "best_u": u, "since_best": 0, "stopped_early": False}
+
+    def save(self, state, path: Path):
+        leaves = jax.tree_util.tree_leaves((state["u"], state["opt_state"], state["best_u"]))
+        meta = {k: state[k] for k in ("step", "history", "best_val", "since_best",
+                                      "stopped_early")}
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
+        np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+                 **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
+        os.replace(tmp, path)
+
+    def load(self, path: Path):
+        fresh = self.initial_state()
+        data = np.load(path)
+        treedef = jax.tree_util.tree_structure((fresh["u"], fresh["opt_state"],
+                                                fresh["best_u"]))
+        leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(treedef.num_leaves)]
+        u, opt_state, best_u = jax.tree_util.tree_unflatten(treedef, leaves)
+        meta = json.loads(bytes(data["meta"]).decode())
+        return {**meta, "u": u, "opt_state": opt_state, "best_u": best_u}
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, state, checkpoint: Path | None = None, log=None):
+        o = self.opts
+        while state["step"] < o.steps and not state["stopped_early"]:
+            s = state["step"]
+            g = self.gains(state["u"])
+            loss, grad = self.value_and_grad(state["u"], self.train_batch(s))
+            grad_norm = float(jnp.sqrt(sum(jnp.sum(x**2) for x in
+                                           jax.tree_util.tree_leaves(grad))))
+            row = {"step": s, **gain_columns(g), "loss": float(loss),
+                   "grad_norm": grad_norm, "bound": self.bound(g), "val_loss": None}
+            if s % o.val_every == 0 or s == o.steps - 1:
+                val = self.mean_cost(g, VALIDATION_SEED_OFFSET, o.val_batches)
+                row["val_loss"] = val
+                if state["best_val"] is None or val < state["best_val"]:
+                    state["best_val"], state["best_u"], state["since_best"] = val, state["u"], 0
+                else:
+                    state["since_best"] += 1
+                    state["stopped_early"] = state["since_best"] >= o.patience
+            # optax's bias correction mixes a Python float and an int32 count, which strict
+            # dtype promotion (e.g. under the test suite) rejects
+            with jax.numpy_dtype_promotion("standard"):
+                updates, state["opt_state"] = self.optimizer.update(grad, state["opt_state"],
+                                                                    state["u"])
+            state["u"] = optax.apply_updates(state["u"], updates)
+            state["history"].append(row)
+            state["step"] = s + 1
+            if log:
+                log(row, state)
+            if checkpoint is not None:
+                self.save(state, checkpoint)
+        return state
+
+    # ------------------------------------------------------------------ baseline
+    def random_search(self, candidates: int, key_seed: int, log=None):
+        """Gradient-free baseline: ``candidates`` random gains around the start (k and
+        beta - 1 scaled by exp(N(0, 1)), alpha moved by N(0, 1) in logit, each kept inside
+        the same margins and made to meet the same budget), each scored on the next training
+        batch; returns (best score, best gains)."""
+        g0 = self.setup.system.gains
+        names = ("k1", "k2", "k3", "k4", "k5", "alpha1", "beta1", "alpha2", "beta2")
+        key = jax.random.PRNGKey(key_seed)
+        best = (float("inf"), None)
+        span = 1 - 2 * ALPHA_MARGIN
+        for c in range(candidates):
+            key, *subs = jax.random.split(key, len(names) + 1)
+            eps = {n: jax.random.normal(k, jnp.shape(getattr(g0, n)), g0.k1.dtype)
+                   for n, k in zip(names, subs)}
+            new = {n: getattr(g0, n) * jnp.exp(eps[n]) for n in K_NAMES}
+            for a in ("alpha1", "alpha2"):
+                p = (getattr(g0, a) - ALPHA_MARGIN) / span
+                new[a] = ALPHA_MARGIN + span * jax.nn.sigmoid(jnp.log(p / (1 - p)) + eps[a])
+            for b in ("beta1", "beta2"):
+                new[b] = 1 + jnp.maximum(BETA_FLOOR, (getattr(g0, b) - 1) * jnp.exp(eps[b]))
+            g = g0.replace(**new)
+            if self.opts.budget is not None:
+                g = enforce_budget(g, self.opts.budget, self.opts.bound_kind)
+            score = float(self.cost_of_gains(g, self.train_batch(c)))
+            if np.isfinite(score) and score < best[0]:
+                best = (score, g)
+            if log:
+                log(c, candidates, score, best[0])
+        return best
