@@ -22,11 +22,14 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/ftsmc reproduce --out out/demo
 
+# Two steps: the quick suite, then the long checks (whole studies, subprocesses, 40 s runs);
+# one compilation cache serves both (tests/conftest.py).
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q --durations=15
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m "not slow" --durations=10
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m slow --durations=10
 
 test-fast: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m "not slow"
 
 clean:
-	rm -rf out .pytest_cache
+	rm -rf out .pytest_cache .jit-cache

@@ -9,6 +9,8 @@ import pytest
 from experiments.fixed_time import log_log_slope
 from ftsmc_jax.cli import main
 
+pytestmark = pytest.mark.slow   # a whole study per module: the CI's slow step
+
 ARGS = ["fixed-time", "--n", "10", "--e0-min", "0.01", "--e0-max", "3", "--t-final", "1.5",
         "--controllers", "ftsmc", "ntsmc"]
 

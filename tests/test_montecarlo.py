@@ -69,6 +69,7 @@ def test_chunk_size_does_not_change_the_results(reference, tmp_path):
     assert _files(out) == _files(reference)
 
 
+@pytest.mark.slow
 def test_four_devices_give_the_same_bytes(reference, tmp_path):
     out = tmp_path / "four_devices"
     p = _subprocess([*STUDY, "--chunk", "8", "--keep", "0", "--out", str(out)], devices=4)
@@ -78,6 +79,7 @@ def test_four_devices_give_the_same_bytes(reference, tmp_path):
     assert _files(out) == _files(reference)
 
 
+@pytest.mark.slow
 def test_kill_then_resume_gives_the_same_bytes(reference, tmp_path):
     out = tmp_path / "killed"
     args = [*STUDY, "--chunk", "3", "--keep", "0", "--out", str(out)]
@@ -104,6 +106,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_two_processes_share_one_study(reference, tmp_path):
     out = tmp_path / "two_processes"
     common = [*STUDY, "--chunk", "4", "--keep", "0", "--out", str(out), "--num-processes",

@@ -19,6 +19,8 @@ from ftsmc_jax.config import build_metric_config, resolve_config
 from ftsmc_jax.many_runs import SIGNALS
 from ftsmc_jax.metrics import metrics_from_samples
 
+pytestmark = pytest.mark.slow   # a whole study per module: the CI's slow step
+
 QUICK = ["--set", "simulation.t_final=1.0", "--set", "reference.step_time=0.5",
          "--set", "simulation.save_every=0.002"]
 

@@ -75,6 +75,7 @@ def tuned(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_history_iterates_are_feasible_and_within_budget(tuned):
     rows = _history(tuned / "history.csv")
     assert len(rows) == 4
@@ -97,6 +98,7 @@ def test_history_iterates_are_feasible_and_within_budget(tuned):
         assert (tuned / name).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_gains_toml_is_a_usable_configuration(tuned):
     cfg = resolve_config(tuned / "gains.toml")
     rows = _history(tuned / "history.csv")
@@ -106,6 +108,7 @@ def test_gains_toml_is_a_usable_configuration(tuned):
     assert len(rows) == report["steps_run"]
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monkeypatch):
     import tuning.tuner as tuner_module
 
@@ -137,6 +140,7 @@ def test_bad_options(bad, where, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_tuner_gradient_matches_central_differences(tuned):
     """The tuner's own value_and_grad (the program ``ftsmc tune`` runs: parametrization,
     budget scaling, the surrogate loop with the torque penalty, the batch mean) against
