@@ -31,6 +31,9 @@ DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
                "gravity_error")
 
 
+MAX_LANES = 1024
+
+
 def _round_up(x, m):
     return -(-x // m) * m
 
@@ -57,6 +60,8 @@ class StudyRunner:
         self.devices = jax.local_devices()
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), ("batch",))
+        # the compiled batch: a function of n only (see evaluate)
+        self.lanes = min(MAX_LANES, 1 << max(0, (self.n - 1).bit_length()))
         self.already_done = sum(self._chunk_path(c).exists() for c in range(self.n_chunks))
         self._compiled = {}
 
@@ -73,15 +78,24 @@ class StudyRunner:
         return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
     def evaluate(self, indices: np.ndarray):
-        """Draws and metrics (dicts of numpy arrays) of the scenarios ``indices``, padded to
-        a shape shared with other chunks (so that few compilations are needed) and sharded
-        over the local devices along the batch."""
+        """Draws and metrics (dicts of numpy arrays) of the scenarios ``indices``.
+
+        They are computed in slices of a fixed ``lanes`` trajectories (the last one padded),
+        ``n_devices`` slices at a time, one per device. The compiled shape depends on ``n``
+        only, never on the chunk size or the device count: XLA CPU compiles a 4096-lane
+        batch differently from a 1000- or 1024-lane one, and the results (even the random
+        draws) then differ in the last bits (measured); up to 1024 lanes every lane's result
+        was found independent of the batch size and of its position in the batch."""
         count = len(indices)
-        full = _round_up(self.chunk, self.n_devices)
-        size = min(full, _round_up(1 << max(0, (count - 1).bit_length()), self.n_devices))
+        group = self.lanes * self.n_devices
+        size = _round_up(count, group)
         padded = np.concatenate([indices, np.full(size - count, indices[-1])]).astype(np.int32)
         fn = self._compiled.setdefault("metrics", self._study_fn())
-        draw, metrics = self._sharded_call(fn, padded)
+        parts = [self._sharded_call(fn, padded[k:k + group]) for k in range(0, size, group)]
+        draw = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a]),
+                                      *[p[0] for p in parts])
+        metrics = jax.tree_util.tree_map(
+            lambda *a: np.concatenate([np.asarray(x) for x in a]), *[p[1] for p in parts])
         out = {"index": np.asarray(indices, np.int64)}
         for f in DRAW_FIELDS:
             out[f] = np.asarray(getattr(draw, f))[:count]
