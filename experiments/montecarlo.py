@@ -14,11 +14,11 @@ Several processes (``--num-processes P --process-id I``, optionally under
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
+from ftsmc_jax._output import write_text_atomic
 from ftsmc_jax.config import ConfigError
 
 MANIFEST = "manifest.json"
@@ -138,13 +138,8 @@ def _prepare_folder(args, manifest):
                                   f"{args.out} ({old.get(key)!r} there)")
         return
     (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
-
-def _atomic_write(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------- the run

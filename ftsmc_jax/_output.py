@@ -21,6 +21,15 @@ def json_safe(x):
     return x
 
 
+def write_text_atomic(path, text: str):
+    """Write ``text`` to ``path`` through a temporary file and a rename: a reader (or a
+    resumed run) sees the old file or the new one, never half of it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
 def write_json(path, obj):
     Path(path).write_text(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._output import json_safe
+from ._output import json_safe, write_text_atomic
 from .bounds import bounds_report
 from .config import build_gains, build_setup
 from .metrics import METRIC_NAMES
@@ -250,8 +250,8 @@ class StudyRunner:
 
         data = self.load_all()
         summary = self.summary(data)
-        _write_atomic(self.out / "scenarios.csv", self.csv_text(data))
-        _write_atomic(self.out / "summary.json",
+        write_text_atomic(self.out / "scenarios.csv", self.csv_text(data))
+        write_text_atomic(self.out / "summary.json",
                       json.dumps(summary, indent=2, allow_nan=False) + "\n")
         kept = self.kept_trajectories()
         figures = write_figures(self.out, data, summary, kept, self.failed(data))
@@ -266,8 +266,3 @@ class StudyRunner:
                                  / max(simulation_s, 1e-9)),
             "figures": figures, "jax_version": jax.__version__})
 
-
-def _write_atomic(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)

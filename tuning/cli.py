@@ -12,11 +12,11 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import sys
 import time
 from pathlib import Path
 
+from ftsmc_jax._output import write_text_atomic
 from ftsmc_jax.config import ConfigError
 
 MANIFEST = "tune_manifest.json"
@@ -118,13 +118,8 @@ def _prepare(args, manifest):
                                   f"{args.out} ({old.get(key)!r} there)")
         return
     out.mkdir(parents=True, exist_ok=True)
-    _atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
-
-def _atomic(path: Path, text: str):
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def history_csv(history) -> str:
@@ -169,7 +164,7 @@ def run(args) -> int:
         say(f"  step {row['step'] + 1:3d}/{args.steps}: loss {row['loss']:.4g}, "
             f"|grad| {row['grad_norm']:.3g}, bound {row['bound']:.4f} s{val} "
             f"({time.perf_counter() - t0:.0f} s)")
-        _atomic(out / "history.csv", history_csv(st["history"]))
+        write_text_atomic(out / "history.csv", history_csv(st["history"]))
 
     state = tuner.run(state, ckpt, progress)
     tune_s = time.perf_counter() - t0
@@ -214,8 +209,8 @@ def run(args) -> int:
         tuned_cfg["controller"][k] = v
     from ftsmc_jax._output import write_json
 
-    _atomic(out / "gains.toml", to_toml(tuned_cfg))
-    _atomic(out / "history.csv", history_csv(state["history"]))
+    write_text_atomic(out / "gains.toml", to_toml(tuned_cfg))
+    write_text_atomic(out / "history.csv", history_csv(state["history"]))
     write_json(out / "report.json", report)
     from .figures import write_figures
 
