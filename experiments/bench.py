@@ -178,6 +178,14 @@ def run_bench(batches, steps, precisions, repeats, grad_batch, log):
         log(f"{r['name']} batch {r['batch']}: {r['traj_steps_per_s']:.3g} traj-steps/s "
             f"(max diff vs ours {r['max_abs_diff_rad']:.1e} rad)")
     results += base
+    from .ceiling import transcendental_ceiling
+
+    ceiling_batch = 4096 if 4096 in batches else max(batches)
+    ceiling = transcendental_ceiling("float64", ceiling_batch, steps, repeats)
+    log(f"transcendental ceiling float64 batch {ceiling_batch}: "
+        f"{ceiling['traj_steps_per_s']:.3g} traj-steps/s (the loop's unavoidable exp/log/trig "
+        "alone, one fused pass)")
+    results.append(ceiling)
     mem = memory(steps, min(1024, max(batches)))
     log(f"memory: {mem['rss_mib_1x']:.0f} MiB at 1x, {mem['rss_mib_4x']:.0f} MiB at 4x")
 
@@ -200,6 +208,9 @@ def run_bench(batches, steps, precisions, repeats, grad_batch, log):
         "value_and_grad_time_per_step_vs_forward": fwd_grad_batch / best["traj_steps_per_s"],
         "default_gradient": best["strategy"],
         "memory_4x_vs_1x": mem["ratio_4x_to_1x"],
+        # how close the loop runs to the fastest possible program (1.0 = at the ceiling)
+        "forward_vs_transcendental_ceiling": (
+            (rate("forward", ceiling_batch) or fwd) / ceiling["traj_steps_per_s"]),
     }
     return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
             "results": results, "ratios": ratios, "memory": mem}

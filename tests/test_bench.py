@@ -34,7 +34,9 @@ def test_bench_json_contract():
     report = json.loads(proc.stdout)
     assert {"device", "jax_version", "results", "ratios"} <= set(report)
     names = {r["name"] for r in report["results"]}
-    assert {"forward", "value_and_grad", "numpy_vectorised", "python_one_at_a_time"} <= names
+    assert {"forward", "value_and_grad", "numpy_vectorised", "python_one_at_a_time",
+            "transcendental_ceiling"} <= names
+    assert report["ratios"]["forward_vs_transcendental_ceiling"] > 0
     for r in report["results"]:
         assert {"name", "batch", "steps", "precision", "traj_steps_per_s", "compile_s"} <= set(r)
         assert r["traj_steps_per_s"] > 0
@@ -42,6 +44,25 @@ def test_bench_json_contract():
     for r in report["results"]:
         if "max_abs_diff_rad" in r:
             assert r["max_abs_diff_rad"] <= 1e-9
+
+
+def test_ceiling_kernel_does_the_counted_work_in_one_pass():
+    # The ceiling is only a ceiling if XLA neither drops nor merges any of the counted
+    # functions: count them in the optimised program of one step.
+    import jax
+    import jax.numpy as jnp
+
+    from experiments.ceiling import MINIMAL_WORK, transcendental_step
+
+    hlo = jax.jit(transcendental_step).lower(jnp.linspace(0.1, 1.0, 8)).compile().as_text()
+
+    def count(op):
+        return hlo.count(f" {op}(")
+
+    assert count("sine") + count("cosine") == MINIMAL_WORK["trig"]
+    assert count("log") == MINIMAL_WORK["log"]
+    assert count("exponential") == MINIMAL_WORK["exp"]
+    assert hlo.count("fusion(") <= 2   # one elementwise pass (the call and its definition)
 
 
 def test_bench_rejects_bad_options():

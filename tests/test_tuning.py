@@ -94,6 +94,8 @@ def test_history_iterates_are_feasible_and_within_budget(tuned):
                            "k4_2", "k5_1", "k5_2"]
     for key in ("initial", "tuned", "random_search"):
         assert np.isfinite(report["held_out_cost"][key])
+        # no gains beat the floor of any controller under the torque limit
+        assert 0 < report["held_out_floor"] <= report["held_out_cost"][key]
     for name in ("loss.png", "gains.png", "tracking.png"):
         assert (tuned / name).stat().st_size > 1000
 

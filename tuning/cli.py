@@ -187,12 +187,16 @@ def run(args) -> int:
     train = {name: tuner.mean_cost(g, 0, 1) for name, g in
              (("initial", g_start), ("tuned", g_tuned))}
     peaks = _peaks_and_traces(tuner, g_start, g_tuned)
+    floor = _held_out_floor(tuner, args) if setup.system.torque_limited else None
     report = {
         "budget": budget, "bound_kind": args.bound,
         "held_out_cost": test, "train_cost_first_batch": train,
         "held_out_improvement": test["initial"] / test["tuned"],
         "tuned_vs_random_search": (test["random_search"] / test["tuned"]
                                    if "random_search" in test else None),
+        # what no controller can beat under the torque limit (tuning/floor.py)
+        "held_out_floor": floor,
+        "largest_possible_improvement": (test["initial"] / floor if floor else None),
         "bounds": {"initial": tuner.bound(g_start), "tuned": tuner.bound(g_tuned),
                    **({"random_search": tuner.bound(base_gains)} if base_gains is not None
                       else {})},
@@ -217,7 +221,9 @@ def run(args) -> int:
     write_figures(out, state["history"], peaks, g_start, g_tuned)
     say(f"  held-out cost: initial {test['initial']:.4g}, tuned {test['tuned']:.4g} "
         f"({report['held_out_improvement']:.2f}x better)"
-        + (f", random search {test['random_search']:.4g}" if "random_search" in test else ""))
+        + (f", random search {test['random_search']:.4g}" if "random_search" in test else "")
+        + (f"; floor for any controller {floor:.4g} ({test['initial'] / floor:.2f}x at most)"
+           if floor else ""))
     say(f"  wrote {args.out}: gains.toml, history.csv, report.json, figures")
     return 0
 
@@ -233,6 +239,25 @@ def _cols_nested(g):
 
     return {k: (np.asarray(getattr(g, k)).tolist()) for k in
             ("k1", "k2", "k3", "k4", "k5", "alpha1", "beta1", "alpha2", "beta2")}
+
+
+def _held_out_floor(tuner, args):
+    """Mean over the held-out scenarios of the floor under the ISE that no controller beats
+    with this torque limit (also a floor of the cost with effort or variation weights: those
+    terms are >= 0). None for arms other than two links (the bound is closed-form)."""
+    import numpy as np
+
+    from .floor import cost_floor
+    from .objective import scenario_batch
+    from .tuner import TEST_SEED_OFFSET
+
+    if tuner.setup.system.arm.masses.shape != (2,):
+        return None
+    b = args.batch
+    floors = [cost_floor(tuner.setup.system, scenario_batch(
+        tuner.dist, tuner.setup.system, args.seed + TEST_SEED_OFFSET, k * b, b), args.t_final)
+        for k in range(args.held_out)]
+    return float(np.mean(np.concatenate(floors)))
 
 
 def _peaks_and_traces(tuner, g_start, g_tuned):
