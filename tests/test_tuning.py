@@ -134,7 +134,8 @@ def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monke
 @pytest.mark.parametrize("bad, where", [(["--steps", "0"], "--steps"),
                                         (["--budget", "-1"], "--budget"),
                                         (["--bound", "loose"], "--bound"),
-                                        (["--lr", "nan"], "--lr")])
+                                        (["--lr", "nan"], "--lr"),
+                                        (["--limit-weight", "-1"], "--limit-weight")])
 def test_bad_options(bad, where, tmp_path, capsys):
     assert main(["tune", "--out", str(tmp_path / "x"), *bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()

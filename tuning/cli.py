@@ -38,7 +38,7 @@ def add_arguments(p):
     p.add_argument("--bound", default="paper", help="budget on the paper's bound or the "
                    "exact one: paper | exact (paper)")
     p.add_argument("--torque-limit", type=float, default=50.0, help="N m (50; 0 = none)")
-    p.add_argument("--lr", type=float, default=0.05, help="Adam learning rate (0.05)")
+    p.add_argument("--lr", type=float, default=0.1, help="Adam learning rate (0.1)")
     p.add_argument("--t-final", type=float, default=0.5, help="horizon, s (0.5)")
     p.add_argument("--e0", type=float, default=0.3, help="initial error ball radius, rad")
     p.add_argument("--de0", type=float, default=0.3, help="initial error-rate radius, rad/s")
@@ -52,6 +52,9 @@ def add_arguments(p):
     p.add_argument("--patience", type=int, default=4)
     p.add_argument("--effort-weight", type=float, default=0.0, help="per (N m)^2 s")
     p.add_argument("--variation-weight", type=float, default=0.0, help="per N m")
+    p.add_argument("--limit-weight", type=float, default=None,
+                   help="weight of the torque-above-limit penalty in the gradient's surrogate, "
+                        "per (N m)^2 s (default: balanced, the penalty starts at 10x the ISE)")
     p.add_argument("--held-out", type=int, default=4, help="held-out batches (4)")
     p.add_argument("--baseline", type=int, default=None,
                    help="random-search candidates (default: 4 per gradient step)")
@@ -81,6 +84,9 @@ def _check(args):
         bad("lr", f"must be a finite number > 0, got {args.lr}")
     if not (finite(args.t_final) and args.t_final > 0):
         bad("t-final", f"must be > 0, got {args.t_final}")
+    if args.limit_weight is not None and not (finite(args.limit_weight)
+                                              and args.limit_weight >= 0):
+        bad("limit-weight", f"must be a finite number >= 0, got {args.limit_weight}")
     for name in ("e0", "de0", "effort_weight", "variation_weight"):
         v = getattr(args, name)
         if not (finite(v) and v >= 0):
@@ -156,6 +162,7 @@ def run(args) -> int:
     say(f"ftsmc tune: {args.steps} steps x {args.batch} scenarios x {args.t_final:g} s, "
         f"torque limit {args.torque_limit:g} N m, budget "
         + ("none" if budget is None else f"{budget:.4f} s ({args.bound} bound)")
+        + (f", penalty weight {tuner.limit_weight:.3g}" if tuner.limit_weight else "")
         + (f"; resuming at step {state['step']}" if state["step"] else ""))
     t0 = time.perf_counter()
 
@@ -190,6 +197,7 @@ def run(args) -> int:
     floor = _held_out_floor(tuner, args) if setup.system.torque_limited else None
     report = {
         "budget": budget, "bound_kind": args.bound,
+        "limit_weight": tuner.limit_weight,
         "held_out_cost": test, "train_cost_first_batch": train,
         "held_out_improvement": test["initial"] / test["tuned"],
         "tuned_vs_random_search": (test["random_search"] / test["tuned"]
@@ -308,7 +316,7 @@ def build_tuner(args, cfg):
     opts = TunerOptions(steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr,
                         budget=budget, bound_kind=args.bound,
                         fresh_batches=not args.fixed_batch, val_every=args.val_every,
-                        patience=args.patience,
+                        patience=args.patience, limit_weight=args.limit_weight,
                         weights=CostWeights(args.effort_weight, args.variation_weight))
     return Tuner(setup, dist, opts), budget
 

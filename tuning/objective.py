@@ -11,7 +11,16 @@ explicit scheme's stability (measured: reverse-mode gradients of 1e29-1e31 again
 differences of ~1e-6). So the *gradient* is taken through the unclipped loop with an exact
 penalty ``w_limit sum_i int (|tau_i| - limit)_+^2 dt`` (``surrogate_cost``), which has the
 same value as the clipped loop wherever the torque stays within the limit; every cost that
-is *reported* (validation, held-out, the baseline's) is computed on the clipped plant. Scenarios come from a
+is *reported* (validation, held-out, the baseline's) is computed on the clipped plant.
+The penalty's weight sets which gains the gradient prefers, and a fixed one is wrong by
+orders of magnitude from one task to the next (the starting law may demand 1e7 N m or 60):
+by default it is *balanced*: ``w_limit = LIMIT_BALANCE * ISE / int (|tau| - limit)_+^2`` at
+the starting gains on the first training batch, so the penalty starts at ``LIMIT_BALANCE``
+times the ISE (``balanced_limit_weight``). Measured on the default task (best validation
+cost; held-out improvement): fixed 1e-3 1.03e-3 (1.28x), 1e-6 1.03e-3 (1.27x), 1e-11
+1.09e-3 (1.04x); balanced x1 (1.2e-10) 7.8e-4 (1.52x), x10 7.6e-4 (1.63x, with lr 0.1).
+``LIMIT_BALANCE = 10`` was picked on the validation cost, not on the held-out one.
+Scenarios come from a
 ``ScenarioDistribution`` by index (``fold_in(seed, index)``), so a batch is reproducible from
 (seed, first index, size) alone.
 """
@@ -24,6 +33,10 @@ import jax.numpy as jnp
 
 from ftsmc_jax.rollout import make_simulator
 from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+
+
+#: the default penalty starts at this multiple of the ISE (see the module docstring)
+LIMIT_BALANCE = 10.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +76,18 @@ def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = Tr
         return jnp.mean(jax.vmap(per_scenario)(metrics))
 
     return cost
+
+
+def balanced_limit_weight(setup, gains, scenarios, balance: float = LIMIT_BALANCE) -> float:
+    """``balance * ISE / torque excess`` (batch means, summed over joints) of the unclipped
+    loop of ``setup`` at ``gains``: the penalty weight at which the penalty starts at
+    ``balance`` times the ISE (0 when the torque never exceeds the limit: no penalty needed)."""
+    sur = surrogate_setup(setup)
+    sim = make_simulator(sur.grid, sur.metric_config)
+    system = sur.system.replace(gains=gains)
+    m = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
+    ise, excess = float(jnp.mean(jnp.sum(m.ise, -1))), float(jnp.mean(jnp.sum(m.torque_excess, -1)))
+    return balance * ise / excess if excess > 0 else 0.0
 
 
 def surrogate_setup(setup):

@@ -20,10 +20,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .objective import CostWeights, make_cost, scenario_batch, surrogate_setup
+from .objective import (CostWeights, balanced_limit_weight, make_cost, scenario_batch,
+                        surrogate_setup)
 from .parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_NAMES, Parametrization, enforce_budget,
                           feasible_gains, gain_columns, joint_bound)
 
+#: random-search candidates scored together in one vmapped call
+RANDOM_SEARCH_GROUP = 4
 # Scenario streams: disjoint seeds for training, validation and the held-out test.
 VALIDATION_SEED_OFFSET = 1_000_003
 TEST_SEED_OFFSET = 2_000_003
@@ -34,7 +37,7 @@ class TunerOptions:
     steps: int = 40
     batch: int = 8
     seed: int = 0
-    lr: float = 0.05
+    lr: float = 0.1
     clip: float = 1.0
     budget: float | None = None
     bound_kind: str = "paper"
@@ -43,7 +46,8 @@ class TunerOptions:
     val_batches: int = 2
     patience: int = 4
     weights: CostWeights = CostWeights()
-    limit_weight: float = 1e-3   # per (N m)^2 s above the torque limit (surrogate only)
+    # per (N m)^2 s above the torque limit (surrogate only); None: balanced (objective.py)
+    limit_weight: float | None = None
 
 
 def make_optimizer(opts: TunerOptions):
@@ -58,10 +62,16 @@ class Tuner:
         self.param = Parametrization(setup.system.gains)
         # reported costs: the plant as configured (clipped torque if limited)
         self.cost_of_gains = jax.jit(make_cost(setup, opts.weights, checkpoint=False))
+        self.cost_of_gain_group = jax.jit(jax.vmap(make_cost(setup, opts.weights,
+                                                             checkpoint=False)))
         # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
+        self.limit_weight = 0.0
+        if setup.system.torque_limited:
+            self.limit_weight = (opts.limit_weight if opts.limit_weight is not None else
+                                 balanced_limit_weight(setup, setup.system.gains,
+                                                       self.train_batch(0)))
         surrogate = make_cost(surrogate_setup(setup), opts.weights,
-                              limit_weight=opts.limit_weight if setup.system.torque_limited
-                              else 0.0)
+                              limit_weight=self.limit_weight)
 
         def objective(u, scenarios):
             g = feasible_gains(self.param, u, opts.budget, opts.bound_kind)
@@ -160,9 +170,9 @@ class Tuner:
         g0 = self.setup.system.gains
         names = ("k1", "k2", "k3", "k4", "k5", "alpha1", "beta1", "alpha2", "beta2")
         key = jax.random.PRNGKey(key_seed)
-        best = (float("inf"), None)
         span = 1 - 2 * ALPHA_MARGIN
-        for c in range(candidates):
+        pool = []
+        for _ in range(candidates):
             key, *subs = jax.random.split(key, len(names) + 1)
             eps = {n: jax.random.normal(k, jnp.shape(getattr(g0, n)), g0.k1.dtype)
                    for n, k in zip(names, subs)}
@@ -175,9 +185,20 @@ class Tuner:
             g = g0.replace(**new)
             if self.opts.budget is not None:
                 g = enforce_budget(g, self.opts.budget, self.opts.bound_kind)
-            score = float(self.cost_of_gains(g, self.train_batch(c)))
-            if np.isfinite(score) and score < best[0]:
-                best = (score, g)
-            if log:
-                log(c, candidates, score, best[0])
+            pool.append(g)
+        # Score RANDOM_SEARCH_GROUP candidates per call (each on its own training batch): wider
+        # batches run faster on XLA CPU; the short last group is padded with repeats.
+        best = (float("inf"), None)
+        stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+        for first in range(0, candidates, RANDOM_SEARCH_GROUP):
+            idx = list(range(first, min(first + RANDOM_SEARCH_GROUP, candidates)))
+            padded = idx + [idx[-1]] * (RANDOM_SEARCH_GROUP - len(idx))
+            scores = self.cost_of_gain_group(stack([pool[c] for c in padded]),
+                                             stack([self.train_batch(c) for c in padded]))
+            for c, score in zip(idx, np.asarray(scores)):
+                score = float(score)
+                if np.isfinite(score) and score < best[0]:
+                    best = (score, pool[c])
+                if log:
+                    log(c, candidates, score, best[0])
         return best
