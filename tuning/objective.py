@@ -86,7 +86,8 @@ def balanced_limit_weight(setup, gains, scenarios, balance: float = LIMIT_BALANC
     sim = make_simulator(sur.grid, sur.metric_config)
     system = sur.system.replace(gains=gains)
     m = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
-    ise, excess = float(jnp.mean(jnp.sum(m.ise, -1))), float(jnp.mean(jnp.sum(m.torque_excess, -1)))
+    ise = float(jnp.mean(jnp.sum(m.ise, -1)))
+    excess = float(jnp.mean(jnp.sum(m.torque_excess, -1)))
     return balance * ise / excess if excess > 0 else 0.0
 
 
