@@ -212,7 +212,7 @@ def _summarise(kind, plant, reach, settle, diverged, magnitudes, t1, t2, b, t_fi
         "within_paper_T3": bool(sup_settle <= b["paper_T3"]) and not (ok & ~settled).any(),
     }
     if predicted is not None and plant == "ideal":
-        err = np.abs(np.where(np.isfinite(reach), reach, np.nan) - predicted)
+        err = np.abs(finite_reach - predicted)
         out["exact_reaching_prediction"] = predicted.tolist()
         out["exact_prediction_error"] = float(np.nanmax(err[ok])) if ok.any() else None
     if settled.sum() >= 3:

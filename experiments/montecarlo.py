@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from ftsmc_jax._output import write_text_atomic
+from ftsmc_jax._output import first_difference, write_text_atomic
 from ftsmc_jax.config import ConfigError
 
 MANIFEST = "manifest.json"
@@ -125,21 +125,17 @@ def _prepare_folder(args, manifest):
     path = out / "chunks" / MANIFEST
     if path.exists():
         old = json.loads(path.read_text())
-        shared = args.num_processes > 1 and all(   # a sibling process made it first
-            json.dumps(old.get(k), sort_keys=True) == json.dumps(v, sort_keys=True)
-            for k, v in manifest.items())
+        changed = first_difference(old, manifest)
+        shared = args.num_processes > 1 and changed is None   # a sibling process made it
         if not args.resume and not shared:
             raise ConfigError(f"--out {args.out}: holds a Monte Carlo run already; add "
                               "--resume to continue it, or choose another folder")
-        for key in manifest:
-            if json.dumps(old.get(key), sort_keys=True) != json.dumps(manifest[key],
-                                                                      sort_keys=True):
-                raise ConfigError(f"--resume: option {key!r} differs from the run in "
-                                  f"{args.out} ({old.get(key)!r} there)")
+        if changed is not None:
+            raise ConfigError(f"--resume: option {changed!r} differs from the run in "
+                              f"{args.out} ({old.get(changed)!r} there)")
         return
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-
 
 
 # ----------------------------------------------------------------------------- the run

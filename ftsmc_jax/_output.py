@@ -30,6 +30,25 @@ def write_text_atomic(path, text: str):
     os.replace(tmp, path)
 
 
+def write_npz_atomic(path, **arrays):
+    """``np.savez`` through a temporary file and a rename (see :func:`write_text_atomic`)."""
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def first_difference(old: dict, new: dict):
+    """The first key of ``new`` whose value differs from ``old``'s (compared as sorted JSON),
+    or None: how a resumed run finds the option that changed."""
+    for key, value in new.items():
+        if json.dumps(old.get(key), sort_keys=True) != json.dumps(value, sort_keys=True):
+            return key
+    return None
+
+
 def write_json(path, obj):
     Path(path).write_text(json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n")
 

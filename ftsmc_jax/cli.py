@@ -1,4 +1,5 @@
-"""Command line: ``ftsmc simulate``, ``bounds``, ``reproduce`` and ``bench`` (SPEC 7).
+"""Command line: ``ftsmc simulate``, ``bounds``, ``bench`` and the studies (``reproduce``,
+``montecarlo``, ``fixed-time``, ``tune``) (SPEC 7).
 
 Bad input ends with exit status 2 and one line on stderr naming the key or file and the rule
 it broke; nothing is written to ``--out`` unless the whole run succeeded.
@@ -6,6 +7,7 @@ it broke; nothing is written to ``--out`` unless the whole run succeeded.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -28,6 +30,18 @@ def _add_config_options(p):
                    help="override one key, e.g. --set controller.k1=[40,20] (repeatable)")
 
 
+STUDY_COMMANDS = (
+    ("reproduce", "experiments.reproduce", "reproduce the paper's Section 5: figures 2-9, "
+     "Table 1 and a report comparing them with the paper"),
+    ("montecarlo", "experiments.montecarlo", "robustness study over random scenarios: "
+     "distributions, tail quantiles, failure rate (chunked, resumable)"),
+    ("fixed-time", "experiments.fixed_time", "empirical check of the fixed-time claim: "
+     "settling and reaching times against |e0| and the bounds"),
+    ("tune", "tuning.cli", "tune the FTSMC gains by gradient descent through the simulation "
+     "(feasible at every iterate; resumable)"),
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="ftsmc", description="Fixed-time sliding-mode control with an "
                      "adaptive RBF network (Ma et al., Processes 2026): simulation in JAX.")
@@ -42,33 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("bench", help="benchmark throughput, gradients, memory and baselines "
                    "(see ftsmc bench --help)", add_help=False)
 
-    from experiments.reproduce import add_arguments as reproduce_arguments
-
-    p = sub.add_parser("reproduce", help="reproduce the paper's Section 5: figures 2-9, "
-                       "Table 1 and a report comparing them with the paper")
-    reproduce_arguments(p)
-    p.set_defaults(func=cmd_reproduce)
-
-    from experiments.montecarlo import add_arguments as montecarlo_arguments
-
-    p = sub.add_parser("montecarlo", help="robustness study over random scenarios: "
-                       "distributions, tail quantiles, failure rate (chunked, resumable)")
-    montecarlo_arguments(p)
-    p.set_defaults(func=cmd_montecarlo)
-
-    from experiments.fixed_time import add_arguments as fixed_time_arguments
-
-    p = sub.add_parser("fixed-time", help="empirical check of the fixed-time claim: settling "
-                       "and reaching times against |e0| and the bounds")
-    fixed_time_arguments(p)
-    p.set_defaults(func=cmd_fixed_time)
-
-    from tuning.cli import add_arguments as tune_arguments
-
-    p = sub.add_parser("tune", help="tune the FTSMC gains by gradient descent through the "
-                       "simulation (feasible at every iterate; resumable)")
-    tune_arguments(p)
-    p.set_defaults(func=cmd_tune)
+    # The studies live in their own modules, each with add_arguments(parser) and run(args).
+    for name, module, help_text in STUDY_COMMANDS:
+        study = importlib.import_module(module)
+        p = sub.add_parser(name, help=help_text)
+        study.add_arguments(p)
+        p.set_defaults(func=study.run)
 
     p = sub.add_parser("bounds", help="print the fixed-time bounds of SPEC 5")
     _add_config_options(p)
@@ -115,30 +108,6 @@ def cmd_bounds(args) -> int:
     net = report["network"]
     print(f"  with network T3 = T2 + T1/theta  {net['T3']:.6f}   (theta = {net['theta']})")
     return 0
-
-
-def cmd_reproduce(args) -> int:
-    from experiments.reproduce import run
-
-    return run(args)
-
-
-def cmd_montecarlo(args) -> int:
-    from experiments.montecarlo import run
-
-    return run(args)
-
-
-def cmd_fixed_time(args) -> int:
-    from experiments.fixed_time import run
-
-    return run(args)
-
-
-def cmd_tune(args) -> int:
-    from tuning.cli import run
-
-    return run(args)
 
 
 def cmd_simulate(args) -> int:

@@ -185,9 +185,12 @@ def chart_gamma(system: System, scenario: Scenario, torque):
     return gamma
 
 
-def _chart_matrix(system: System, q, chart):
+def _nominal_mass(system: System, q):
+    return arm_terms(system.arm, q, jnp.zeros_like(q), system.dynamics).M
+
+
+def _chart_matrix(M0, chart):
     """``Gamma(q) = M0(q)^-1 diag(chart) M0(q)`` (chart: gamma-scaled unclipped mask)."""
-    M0 = arm_terms(system.arm, q, jnp.zeros_like(q), system.dynamics).M
     return jnp.linalg.solve(M0, chart[:, None] * M0)
 
 
@@ -199,7 +202,7 @@ def _base(system: System, t, q):
 def chart_offset(system: System, t, q, chart):
     """``Gamma(q) k2 sig(e)^a1`` (``gamma k2 sig(e)^a1`` without a limit): p = q' + offset."""
     if system.torque_limited:
-        return _chart_matrix(system, q, chart) @ _base(system, t, q)
+        return _chart_matrix(_nominal_mass(system, q), chart) @ _base(system, t, q)
     return chart * _base(system, t, q)
 
 
@@ -214,13 +217,14 @@ def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
         dx, out, parts = _loop(system, scenario, t, x)
         return dx.replace(dq=parts.regular), out
     base = _base(system, t, y.q)
-    Gamma = _chart_matrix(system, y.q, chart)
+    M0 = _nominal_mass(system, y.q)
+    Gamma = _chart_matrix(M0, chart)
     x = y.replace(dq=y.dq - Gamma @ base)
     dx, out, parts = _loop(system, scenario, t, x)
-    _, dGamma = jax.jvp(lambda qq: _chart_matrix(system, qq, chart), (y.q,), (x.dq,))
+    _, dGamma = jax.jvp(lambda qq: _chart_matrix(_nominal_mass(system, qq), chart), (y.q,),
+                        (x.dq,))
     gamma = 1 / (1 + scenario.errors.mass)
     changed = gamma * parts.unclipped - chart     # 0 unless a joint's clipping changed
-    M0 = arm_terms(system.arm, y.q, jnp.zeros_like(y.q), system.dynamics).M
     residual = jnp.linalg.solve(M0, jnp.where(changed != 0, changed * parts.singular_command,
                                               0.0))
     dp = parts.regular + dGamma @ base + residual

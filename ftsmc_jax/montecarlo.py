@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
-import os
 import time
 from pathlib import Path
 
@@ -19,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._output import json_safe, write_text_atomic
+from ._output import json_safe, write_npz_atomic, write_text_atomic
 from .bounds import bounds_report
 from .config import build_gains, build_setup
 from .metrics import METRIC_NAMES
@@ -92,10 +91,8 @@ class StudyRunner:
         padded = np.concatenate([indices, np.full(size - count, indices[-1])]).astype(np.int32)
         fn = self._compiled.setdefault("metrics", self._study_fn())
         parts = [self._sharded_call(fn, padded[k:k + group]) for k in range(0, size, group)]
-        draw = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a]),
-                                      *[p[0] for p in parts])
-        metrics = jax.tree_util.tree_map(
-            lambda *a: np.concatenate([np.asarray(x) for x in a]), *[p[1] for p in parts])
+        draw, metrics = jax.tree_util.tree_map(
+            lambda *a: np.concatenate([np.asarray(x) for x in a]), *parts)
         out = {"index": np.asarray(indices, np.int64)}
         for f in DRAW_FIELDS:
             out[f] = np.asarray(getattr(draw, f))[:count]
@@ -147,10 +144,8 @@ class StudyRunner:
         for c in todo:
             indices = np.arange(c * self.chunk, min(self.n, (c + 1) * self.chunk))
             result = self.evaluate(indices)
-            path = self._chunk_path(c)
-            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-            np.savez(tmp, **result)
-            os.replace(tmp, path)   # atomic: a chunk file is either whole or absent
+            # atomic: a chunk file is either whole or absent
+            write_npz_atomic(self._chunk_path(c), **result)
             done += len(indices)
             if log:
                 log(done, total, c)
@@ -252,7 +247,7 @@ class StudyRunner:
         summary = self.summary(data)
         write_text_atomic(self.out / "scenarios.csv", self.csv_text(data))
         write_text_atomic(self.out / "summary.json",
-                      json.dumps(summary, indent=2, allow_nan=False) + "\n")
+                          json.dumps(summary, indent=2, allow_nan=False) + "\n")
         kept = self.kept_trajectories()
         figures = write_figures(self.out, data, summary, kept, self.failed(data))
         steps = self.setup.grid.n_steps

@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from ftsmc_jax._output import write_text_atomic
+from ftsmc_jax._output import first_difference, write_text_atomic
 from ftsmc_jax.config import ConfigError
 
 MANIFEST = "tune_manifest.json"
@@ -118,14 +118,13 @@ def _prepare(args, manifest):
             raise ConfigError(f"--out {args.out}: holds a tuning run; add --resume or choose "
                               "another folder")
         old = json.loads(path.read_text())
-        for key, value in manifest.items():
-            if json.dumps(old.get(key), sort_keys=True) != json.dumps(value, sort_keys=True):
-                raise ConfigError(f"--resume: option {key!r} differs from the run in "
-                                  f"{args.out} ({old.get(key)!r} there)")
+        changed = first_difference(old, manifest)
+        if changed is not None:
+            raise ConfigError(f"--resume: option {changed!r} differs from the run in "
+                              f"{args.out} ({old.get(changed)!r} there)")
         return
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-
 
 
 def history_csv(history) -> str:
@@ -245,8 +244,9 @@ def _cols(g):
 def _cols_nested(g):
     import numpy as np
 
-    return {k: (np.asarray(getattr(g, k)).tolist()) for k in
-            ("k1", "k2", "k3", "k4", "k5", "alpha1", "beta1", "alpha2", "beta2")}
+    from .parametrize import EXPONENTS, K_NAMES
+
+    return {k: np.asarray(getattr(g, k)).tolist() for k in K_NAMES + EXPONENTS}
 
 
 def _held_out_floor(tuner, args):
@@ -256,15 +256,12 @@ def _held_out_floor(tuner, args):
     import numpy as np
 
     from .floor import cost_floor
-    from .objective import scenario_batch
     from .tuner import TEST_SEED_OFFSET
 
     if tuner.setup.system.arm.masses.shape != (2,):
         return None
-    b = args.batch
-    floors = [cost_floor(tuner.setup.system, scenario_batch(
-        tuner.dist, tuner.setup.system, args.seed + TEST_SEED_OFFSET, k * b, b), args.t_final)
-        for k in range(args.held_out)]
+    floors = [cost_floor(tuner.setup.system, batch, args.t_final)
+              for batch in tuner.batches(TEST_SEED_OFFSET, args.held_out)]
     return float(np.mean(np.concatenate(floors)))
 
 

@@ -36,13 +36,12 @@ def write_figures(out: Path, history, traces, g_start, g_tuned) -> list[str]:
     a1.set_ylabel("gain / initial gain")
     a1.set_yscale("log")
     a2.set_ylabel("exponent / initial exponent")
+    a2.plot(steps, np.array([r["bound"] for r in history]) / history[0]["bound"], "k--",
+            label="bound / initial bound")
     for a in (a1, a2):
         a.set_xlabel("step")
         a.grid(alpha=0.3, which="both")
         a.legend(fontsize=7, ncol=2)
-    a2.plot(steps, np.array([r["bound"] for r in history]) / history[0]["bound"], "k--",
-            label="bound / initial bound")
-    a2.legend(fontsize=7, ncol=2)
     fig.suptitle("Gains over the iterations (every iterate feasible)")
     fig.tight_layout()
     fig.savefig(out / "gains.png", dpi=110)

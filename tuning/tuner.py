@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
+from ftsmc_jax._output import write_npz_atomic
 
 from .objective import (CostWeights, balanced_limit_weight, make_cost, scenario_batch,
                         surrogate_setup)
@@ -95,11 +96,14 @@ class Tuner:
     def mean_cost(self, g, seed_offset: int, batches: int) -> float:
         """Mean cost over ``batches`` batches of the stream ``seed + seed_offset`` (batches
         of the training size, so one compiled function serves every evaluation)."""
+        return float(np.mean([float(self.cost_of_gains(g, b))
+                              for b in self.batches(seed_offset, batches)]))
+
+    def batches(self, seed_offset: int, count: int):
+        """The first ``count`` batches (training size) of the stream ``seed + seed_offset``."""
         b = self.opts.batch
-        costs = [float(self.cost_of_gains(g, scenario_batch(
-            self.dist, self.setup.system, self.opts.seed + seed_offset, k * b, b)))
-            for k in range(batches)]
-        return float(np.mean(costs))
+        return [scenario_batch(self.dist, self.setup.system, self.opts.seed + seed_offset,
+                               k * b, b) for k in range(count)]
 
     # ------------------------------------------------------------------ state
     def initial_state(self):
@@ -113,10 +117,8 @@ class Tuner:
         leaves = jax.tree_util.tree_leaves((state["u"], state["opt_state"], state["best_u"]))
         meta = {k: state[k] for k in ("step", "history", "best_val", "since_best",
                                       "stopped_early")}
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-        np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
-                 **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
-        os.replace(tmp, path)
+        write_npz_atomic(path, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+                         **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
 
     def load(self, path: Path):
         fresh = self.initial_state()
