@@ -22,14 +22,14 @@ $(TEST_STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	$(BIN)/ftsmc reproduce --out out/demo
 
-# Two steps: the quick suite, then the long checks (whole studies, subprocesses, 40 s runs);
-# one compilation cache serves both (tests/conftest.py).
+# The whole suite on both cores (pytest-xdist: JIT compilation is single-threaded, so two
+# workers halve the wall time); one compilation cache serves both workers and the
+# subprocesses the tests start (tests/conftest.py).
 test: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m "not slow" --durations=10
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m slow --durations=10
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 --durations=15
 
 test-fast: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -m "not slow"
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not slow"
 
 clean:
 	rm -rf out .pytest_cache .jit-cache

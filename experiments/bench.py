@@ -1,4 +1,5 @@
-"""``ftsmc bench``: throughput, gradient cost, memory and baselines of the paper's loop.
+"""The benchmark: throughput, gradient cost, memory and baselines of the paper's loop
+(``run_bench(BenchSpec())``, what ``ftsmc bench`` runs).
 
 Every figure is measured after compilation (AOT ``lower().compile()``, timed separately) as
 the median of ``--repeats`` runs ended by ``block_until_ready``. Speed is reported as
@@ -7,15 +8,51 @@ baselines measured in the same run, since the machines are shared and noisy.
 """
 from __future__ import annotations
 
-import json
+import dataclasses
 import resource
 import statistics
 import subprocess
 import sys
 import time
 
+from ftsmc_jax import study
+
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
 QUICK_BATCHES = (1, 64, 1024)
+PRECISIONS = ("float64", "float32")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BenchSpec(study.Spec):
+    """What ``ftsmc bench`` measures (field names = its options): ``batch`` sizes (None:
+    ``DEFAULT_BATCHES``, or ``QUICK_BATCHES`` with ``quick``), uniform ``steps`` after the
+    graded start (at most 100 with ``quick``), ``precision``s (None: both), ``repeats``."""
+
+    batch: tuple[int, ...] | None = None
+    steps: int = 400
+    precision: tuple[str, ...] | None = None
+    repeats: int = 3
+    quick: bool = False
+
+    def check(self) -> None:
+        study.check_int(self.steps, "steps", minimum=1)
+        study.check_int(self.repeats, "repeats", minimum=1)
+        for b in self.batch or ():
+            study.check_int(b, "batch", minimum=1)
+        for p in self.precision or ():
+            study.check_choice(p, "precision", PRECISIONS, "precision")
+
+    @property
+    def batches(self) -> tuple[int, ...]:
+        return self.batch or (QUICK_BATCHES if self.quick else DEFAULT_BATCHES)
+
+    @property
+    def uniform_steps(self) -> int:
+        return min(self.steps, 100) if self.quick else self.steps
+
+    @property
+    def precisions(self) -> tuple[str, ...]:
+        return self.precision or PRECISIONS
 
 
 def _setup(precision, uniform_steps, batch, seed=0):
@@ -23,13 +60,12 @@ def _setup(precision, uniform_steps, batch, seed=0):
     import numpy as np
 
     from ftsmc_jax import build_setup, resolve_config, stack_scenarios
-    from ftsmc_jax.config import build_scenario
+    from ftsmc_jax.builders import build_scenario
 
-    overrides = [f"simulation.precision={precision}"]
     dt = resolve_config()["simulation"]["dt"]
-    overrides.append(f"simulation.t_final={uniform_steps * dt!r}")
-    overrides.append(f"simulation.save_every={dt!r}")
-    cfg = resolve_config(overrides=overrides)
+    cfg = resolve_config(values={"simulation.precision": precision,
+                                 "simulation.t_final": uniform_steps * dt,
+                                 "simulation.save_every": dt})
     setup = build_setup(cfg)
     rng = np.random.default_rng(seed)
     q0 = rng.uniform(-0.5, 0.5, (batch, 2))
@@ -81,7 +117,7 @@ def value_and_grad(precision, batch, steps, repeats, strategy):
     theta0, unravel = ravel_pytree(setup.system.gains)
 
     def cost(theta):
-        system = setup.system.replace(gains=unravel(theta))
+        system = setup.system.with_gains(unravel(theta))
         return jnp.mean(jax.vmap(lambda s: tracking_cost(run, system, s))(scenarios))
 
     if strategy == "reverse":
@@ -103,8 +139,9 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     import jax
     import numpy as np
 
-    from experiments.numpy_loop import NumpyLoop
     from ftsmc_jax import make_simulator
+
+    from .numpy_loop import NumpyLoop
 
     cfg, setup, scenarios, q0, dq0 = _setup("float64", steps, batch)
     ours = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
@@ -134,7 +171,7 @@ def memory_probe(steps, batch):
     """Peak RSS (MiB) of a metrics-only run, in this (fresh) process."""
     import jax
 
-    jax.config.update("jax_enable_x64", True)
+    study.enable_precision()
     from ftsmc_jax import make_simulator
 
     _, setup, scenarios, _, _ = _setup("float64", steps, batch)
@@ -146,8 +183,9 @@ def memory_probe(steps, batch):
 def memory(steps, batch):
     out = {}
     for factor in (1, 4):
-        proc = subprocess.run([sys.executable, "-m", "experiments.bench", "--memory-probe",
-                               str(steps * factor), "--batch", str(batch)],
+        probe = (f"from {__name__} import memory_probe; "
+                 f"print(memory_probe({steps * factor}, {batch}))")
+        proc = subprocess.run([sys.executable, "-c", probe],
                               capture_output=True, text=True, check=True)
         out[f"rss_mib_{factor}x"] = float(proc.stdout.strip().splitlines()[-1])
     out["ratio_4x_to_1x"] = out["rss_mib_4x"] / out["rss_mib_1x"]
@@ -155,9 +193,15 @@ def memory(steps, batch):
     return out
 
 
-def run_bench(batches, steps, precisions, repeats, grad_batch, log):
+def run_bench(spec: BenchSpec, log=print) -> dict:
+    """Every measurement of ``spec``; returns the report (what ``ftsmc bench --json``
+    prints). Bad options raise a one-line :class:`ConfigError` before any work."""
+    spec.check()
+    study.enable_precision()
     import jax
 
+    batches, steps, repeats = spec.batches, spec.uniform_steps, spec.repeats
+    precisions, grad_batch = spec.precisions, min(64, max(spec.batches))
     results = []
     for precision in precisions:
         for b in batches:
@@ -214,53 +258,3 @@ def run_bench(batches, steps, precisions, repeats, grad_batch, log):
     }
     return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
             "results": results, "ratios": ratios, "memory": mem}
-
-
-def main(argv=None) -> int:
-    from ftsmc_jax.cli import UsageError, _Parser
-
-    parser = _Parser(prog="ftsmc bench", description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, action="append", help="batch size (repeatable)")
-    parser.add_argument("--steps", type=int, default=400,
-                        help="uniform steps after the graded start (default 400)")
-    parser.add_argument("--precision", choices=("float64", "float32"), action="append")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--quick", action="store_true", help="batches 1, 64, 1024; 100 steps")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--memory-probe", type=int, help="==SUPPRESS==")
-    try:
-        args = parser.parse_args(argv)
-    except UsageError as exc:
-        print(f"ftsmc: error: {exc}", file=sys.stderr)
-        return 2
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if args.memory_probe:
-        print(memory_probe(args.memory_probe, (args.batch or [1024])[0]))
-        return 0
-    for name, value in (("--steps", args.steps), ("--repeats", args.repeats)):
-        if value < 1:
-            print(f"ftsmc bench: error: {name} must be >= 1 (got {value})", file=sys.stderr)
-            return 2
-    if args.batch and min(args.batch) < 1:
-        print(f"ftsmc bench: error: --batch must be >= 1 (got {min(args.batch)})",
-              file=sys.stderr)
-        return 2
-    batches = tuple(args.batch) if args.batch else (QUICK_BATCHES if args.quick
-                                                    else DEFAULT_BATCHES)
-    steps = min(args.steps, 100) if args.quick else args.steps
-    precisions = tuple(args.precision) if args.precision else ("float64", "float32")
-    log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
-    report = run_bench(batches, steps, precisions, args.repeats,
-                       grad_batch=min(64, max(batches)), log=log)
-    if args.json:
-        print(json.dumps(report))
-    else:
-        for k, v in report["ratios"].items():
-            print(f"{k}: {v if isinstance(v, str) else f'{v:.3g}'}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,69 +1,83 @@
-"""``ftsmc fixed-time``: does the settling time have a bound independent of the initial state?
+"""The fixed-time study: does the settling time have a bound independent of the initial
+state? ``run_fixed_time(FixedTimeSpec(), out_dir)`` (what ``ftsmc fixed-time`` runs).
 
 Initial errors of log-spaced magnitudes |e0| (random directions in the joint-error and
 error-rate space: ``(e(0), e'(0)) = |e0| u``, ``u`` a random unit vector of R^2n) are run for
 each controller on the paper's uncertain plant and on the ideal plant (no model error, no
 external force). Per run it measures the reaching time (first |S_i| <= the reaching band) and
 the settling time (last exit of |e_i| from ``--band`` rad), and compares their suprema with
-the exact bounds T1*, T1* + T2* and the paper's T0 and T3. For ``ntsmc`` (not fixed-time) it
-fits the log-log slope of settling time against |e0|.
+the exact bounds T1*, T1* + T2* and the paper's T0 and T3 (docs/model.md §5). It fits the
+log-log slope of settling time against |e0|: for a law without a fixed-time bound (``ntsmc``)
+it is positive.
 
-On the ideal plant the ``ftsmc`` surface obeys the reaching law (9) exactly, so each run's
+On the ideal plant a surface that obeys the reaching law (9) (``ftsmc``, ``ftsmc-rbf``; the
+registry entry's ``obeys_reaching_law``) does so exactly, so each run's
 reaching time must equal the exact integral from its own |S_i(0)| (reported as
 ``exact_prediction_error``): a check of the simulator as much as of the paper.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 import time
+from pathlib import Path
+from typing import Callable
 
-from ftsmc_jax.config import ConfigError
+from ftsmc_jax import controllers, study
 
-CONTROLLERS = ("ftsmc-rbf", "ftsmc", "ntsmc")
 PLANTS = ("uncertain", "ideal")
 
 
-def add_arguments(p):
-    p.add_argument("--config", metavar="FILE", help="TOML base configuration (default: paper)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one configuration key (repeatable)")
-    p.add_argument("--n", type=int, default=24, help="initial errors per controller and plant")
-    p.add_argument("--e0-min", type=float, default=1e-3, help="smallest |e0| (rad, 1e-3)")
-    p.add_argument("--e0-max", type=float, default=3.0, help="largest |e0| (rad, 3)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the directions (0)")
-    p.add_argument("--t-final", type=float, default=5.0, help="horizon, s (5)")
-    p.add_argument("--band", type=float, default=5e-3,
-                   help="settling band: |e_i| below it for good, rad (5e-3: above the "
-                        "1.6e-3 rad steady-state error of ftsmc on the uncertain plant)")
-    p.add_argument("--reach-band", type=float, default=1e-4,
-                   help="the surface counts as reached when |S_i| <= this (1e-4)")
-    p.add_argument("--controllers", nargs="+", default=list(CONTROLLERS),
-                   help=f"which of {', '.join(CONTROLLERS)} (all)")
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class FixedTimeSpec(study.ConfiguredSpec):
+    """Everything the fixed-time study is run with (field names = the ``ftsmc fixed-time``
+    options); the defaults are the command line's."""
+
+    n: int = 24                             # initial errors per controller and plant
+    e0_min: float = 1e-3                    # smallest |e0|, rad
+    e0_max: float = 3.0                     # largest |e0|, rad
+    seed: int = 0                           # seed of the directions
+    t_final: float = 5.0                    # horizon, s
+    # settling band, rad: above the 1.6e-3 rad steady-state error of ftsmc on the uncertain
+    # plant
+    band: float = 5e-3
+    reach_band: float = 1e-4                # the surface counts as reached when |S_i| <= it
+    controllers: tuple[str, ...] = dataclasses.field(default_factory=controllers.names)
+
+    def check(self) -> None:
+        """One-line :class:`ConfigError` naming the first bad option."""
+        study.check_int(self.n, "n", minimum=2)
+        study.check_number(self.e0_min, "e0_min", above=0)
+        study.check_number(self.e0_max, "e0_max", above=self.e0_min)
+        study.check_number(self.t_final, "t_final", above=0)
+        study.check_number(self.band, "band", above=0)
+        study.check_number(self.reach_band, "reach_band", above=0)
+        study.check_int(self.seed, "seed", minimum=0)
+        if not self.controllers:
+            study.fail("controllers", "name at least one controller")
+        for kind in self.controllers:
+            study.check_choice(kind, "controllers", controllers.names(), "controller")
+
+    def resolve(self, kind: str | None = None) -> dict:
+        """The configuration of the study (of controller ``kind``, if given)."""
+        values = {"simulation.t_final": self.t_final, "metrics.convergence_band": self.band,
+                  "metrics.reaching_band": self.reach_band}
+        if kind is not None:
+            values["controller.kind"] = kind
+        return self.source.resolve(values=values)
 
 
-def _check(args):
-    def bad(option, rule):
-        raise ConfigError(f"--{option}: {rule}")
+@dataclasses.dataclass(frozen=True)
+class FixedTimeResult:
+    """What the study wrote (``fixed_time.json`` and ``fixed_time.png`` in ``out_dir``) and
+    its key numbers per ``controller/plant``: the largest settling time and whether it is
+    within the paper's T3; ``data`` is the ``fixed_time.json`` object."""
 
-    if args.n < 2:
-        bad("n", f"must be >= 2, got {args.n}")
-    if not (0 < args.e0_min < float("inf")):
-        bad("e0-min", f"must be a finite number > 0, got {args.e0_min}")
-    if not (args.e0_min < args.e0_max < float("inf")):
-        bad("e0-max", f"must be finite and > --e0-min ({args.e0_min}), got {args.e0_max}")
-    if not (0 < args.t_final < float("inf")):
-        bad("t-final", f"must be > 0, got {args.t_final}")
-    if not (0 < args.band < float("inf")):
-        bad("band", f"must be > 0, got {args.band}")
-    if not (0 < args.reach_band < float("inf")):
-        bad("reach-band", f"must be > 0, got {args.reach_band}")
-    if args.seed < 0:
-        bad("seed", f"must be >= 0, got {args.seed}")
-    for c in args.controllers:
-        if c not in CONTROLLERS:
-            bad("controllers", f"unknown controller {c!r} (known: {', '.join(CONTROLLERS)})")
+    out_dir: Path
+    sup_settling_time: dict
+    within_paper_T3: dict
+    data: dict
 
 
 def _nanmax(x, axis):
@@ -101,45 +115,43 @@ def _directions(seed, n, dim):
     return u / jnp.linalg.norm(u, axis=1, keepdims=True)
 
 
-def study(args, log=print) -> dict:
-    """Run the study; returns the ``fixed_time.json`` object (numbers as plain floats)."""
+def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) -> dict:
+    """Run the study (float64 must be enabled); returns the ``fixed_time.json`` object
+    (numbers as plain floats)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     from ftsmc_jax.bounds import bounds_report, exact_reaching_time
-    from ftsmc_jax.config import build_gains, build_scenario, build_setup, resolve_config
+    from ftsmc_jax.builders import build_gains, build_scenario, build_setup
     from ftsmc_jax.reference import reference
     from ftsmc_jax.rollout import batch_simulator, stack_scenarios
     from ftsmc_jax.surface import sliding_surface
 
-    base = list(args.overrides) + [f"simulation.t_final={args.t_final!r}",
-                                   f"metrics.convergence_band={args.band!r}",
-                                   f"metrics.reaching_band={args.reach_band!r}"]
-    cfg0 = resolve_config(args.config, base)
+    cfg0 = spec.resolve()
     gains = build_gains(cfg0, jnp.float64)
     bounds = bounds_report(gains, cfg0["bounds"]["theta"])
     t1, t2 = np.array(bounds["reaching"]["exact"]), np.array(bounds["sliding"]["exact"])
-    magnitudes = np.geomspace(args.e0_min, args.e0_max, args.n)
+    magnitudes = np.geomspace(spec.e0_min, spec.e0_max, spec.n)
     n_j = len(cfg0["arm"]["masses"])
-    u = np.asarray(_directions(args.seed, args.n, 2 * n_j))
+    u = np.asarray(_directions(spec.seed, spec.n, 2 * n_j))
     e0, de0 = magnitudes[:, None] * u[:, :n_j], magnitudes[:, None] * u[:, n_j:]
 
     result = {"magnitudes": magnitudes.tolist(), "e0": e0.tolist(), "de0": de0.tolist(),
-              "band": args.band, "reach_band": args.reach_band, "t_final": args.t_final,
+              "band": spec.band, "reach_band": spec.reach_band, "t_final": spec.t_final,
               "bounds": {"exact_T1": t1.tolist(), "exact_T2": t2.tolist(),
                          "exact_T1_plus_T2": (t1 + t2).tolist(),
                          "paper_T0": bounds["total"]["paper"],
                          "paper_T3": bounds["network"]["T3"]},
               "runs": {}}
-    for kind in args.controllers:
+    for kind in spec.controllers:
         t0 = time.perf_counter()
-        cfg = resolve_config(args.config, base + [f"controller.kind={kind}"])
+        cfg = spec.resolve(kind)
         setup = build_setup(cfg)
         qd, dqd, _ = reference(setup.system.reference, jnp.zeros((), setup.dtype))
         scenarios = []
         for plant in PLANTS:
-            for i in range(args.n):
+            for i in range(spec.n):
                 s = build_scenario(cfg, index=i)
                 s = s.replace(q0=qd + jnp.asarray(e0[i], setup.dtype),
                               dq0=dqd + jnp.asarray(de0[i], setup.dtype))
@@ -149,21 +161,23 @@ def study(args, log=print) -> dict:
                 scenarios.append(s)
         metrics = batch_simulator(setup.grid, setup.metric_config)(
             setup.system, stack_scenarios(scenarios)).metrics
-        reach = np.asarray(metrics.reaching_time).reshape(2, args.n, n_j)
-        settle = np.asarray(metrics.convergence_time).reshape(2, args.n, n_j)
-        diverged = np.asarray(metrics.diverged).reshape(2, args.n)
+        reach = np.asarray(metrics.reaching_time).reshape(2, spec.n, n_j)
+        settle = np.asarray(metrics.convergence_time).reshape(2, spec.n, n_j)
+        diverged = np.asarray(metrics.diverged).reshape(2, spec.n)
         S0 = np.asarray(jax.vmap(lambda a, b: sliding_surface(gains, a, b))(
             jnp.asarray(e0), jnp.asarray(de0)))
         # time from |S0| down to the reaching band, by the exact integral of (9)
-        band = jnp.full((n_j,), args.reach_band)
+        band = jnp.full((n_j,), spec.reach_band)
         predicted = np.asarray(jax.vmap(lambda s: jnp.maximum(
             exact_reaching_time(gains, s) - exact_reaching_time(gains, band), 0.0))(
             jnp.asarray(S0)))
+        # the exact prediction holds only for a surface that obeys the reaching law (9)
+        obeys = controllers.lookup(kind).obeys_reaching_law
         for p, plant in enumerate(PLANTS):
             result["runs"][f"{kind}/{plant}"] = _summarise(
                 kind, plant, reach[p], settle[p], diverged[p], magnitudes, t1, t2,
-                result["bounds"], args.t_final, predicted if kind != "ntsmc" else None)
-        log(f"  {kind}: {2 * args.n} runs in {time.perf_counter() - t0:.0f} s")
+                result["bounds"], spec.t_final, predicted if obeys else None)
+        log(f"  {kind}: {2 * spec.n} runs in {time.perf_counter() - t0:.0f} s")
     result["summary"] = [_sentence(r, result["bounds"]) for r in result["runs"].values()]
     return result
 
@@ -179,7 +193,8 @@ def _sentence(r, b) -> str:
             + " x the exact T1* + T2*")
     if r["not_settled"]:
         text += f"; {r['not_settled']} runs did not settle within the horizon"
-    if "settling_slope" in r and r["controller"] == "ntsmc":
+    # the slope matters for a law without a fixed-time bound (it grows with |e0|)
+    if "settling_slope" in r and not controllers.lookup(r["controller"]).has_fixed_time_gains:
         sl = r["settling_slope"]
         text += (f"; log-log slope of settling time against |e0| {sl['slope']:.3f} "
                  f"(95 % CI {sl['ci95'][0]:.3f} to {sl['ci95'][1]:.3f})")
@@ -230,7 +245,10 @@ def figure(result, path):
     b = result["bounds"]
     m = np.asarray(result["magnitudes"])
     fig, axes = plt.subplots(1, len(PLANTS), figsize=(12, 4.8), sharey=True)
-    colours = {"ftsmc-rbf": "tab:red", "ftsmc": "tab:blue", "ntsmc": "black"}
+    # one colour per controller, in the order they ran (any number of controllers)
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    kinds = list(dict.fromkeys(r["controller"] for r in result["runs"].values()))
+    colours = {kind: cycle[i % len(cycle)] for i, kind in enumerate(kinds)}
     for ax, plant in zip(axes, PLANTS):
         for key, r in result["runs"].items():
             if r["plant"] != plant:
@@ -260,25 +278,36 @@ def figure(result, path):
     plt.close(fig)
 
 
-def run(args) -> int:
-    _check(args)
-    import jax
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
 
-    jax.config.update("jax_enable_x64", True)
+
+def run_fixed_time(spec: FixedTimeSpec, out_dir,
+                   log: Callable[[str], None] = _stderr) -> FixedTimeResult:
+    """Run the study ``spec`` and write ``fixed_time.json`` and ``fixed_time.png`` to
+    ``out_dir`` (staged: nothing there changes unless the whole run succeeds). Bad options
+    raise a one-line :class:`ConfigError` before any work. ``log`` gets progress lines (None:
+    quiet)."""
     from ftsmc_jax._output import staged_output, write_json
-    from ftsmc_jax.config import resolve_config
 
-    resolve_config(args.config, args.overrides)   # bad keys fail here, before any work
-    print(f"ftsmc fixed-time: {args.n} initial errors from {args.e0_min:g} to "
-          f"{args.e0_max:g} rad, controllers {', '.join(args.controllers)}, both plants, "
-          f"{args.t_final:g} s", file=sys.stderr)
-    result = study(args, log=lambda s: print(s, file=sys.stderr, flush=True))
-    with staged_output(args.out) as stage:
+    spec.check()
+    for kind in spec.controllers:   # bad keys fail here, before any work
+        spec.resolve(kind)
+    study.enable_precision()
+    log = log or (lambda line: None)
+    log(f"ftsmc fixed-time: {spec.n} initial errors from {spec.e0_min:g} to "
+        f"{spec.e0_max:g} rad, controllers {', '.join(spec.controllers)}, both plants, "
+        f"{spec.t_final:g} s")
+    result = fixed_time_study(spec, log=log)
+    with staged_output(out_dir) as stage:
         write_json(stage / "fixed_time.json", result)
         figure(result, stage / "fixed_time.png")
     for key, r in result["runs"].items():
-        print(f"  {key:18s} sup settling {r['sup_settling_time']:.4f} s "
-              f"({r['sup_settling_over_paper_T3']:.2f} x T3), sup reaching / T1* "
-              + ", ".join(f"{x:.3f}" for x in r["sup_reaching_over_exact_T1"]),
-              file=sys.stderr)
-    return 0
+        log(f"  {key:18s} sup settling {r['sup_settling_time']:.4f} s "
+            f"({r['sup_settling_over_paper_T3']:.2f} x T3), sup reaching / T1* "
+            + ", ".join(f"{x:.3f}" for x in r["sup_reaching_over_exact_T1"]))
+    return FixedTimeResult(
+        out_dir=Path(out_dir),
+        sup_settling_time={k: r["sup_settling_time"] for k, r in result["runs"].items()},
+        within_paper_T3={k: r["within_paper_T3"] for k, r in result["runs"].items()},
+        data=result)

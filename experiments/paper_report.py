@@ -1,6 +1,6 @@
 """What ``ftsmc reproduce`` concludes: Table 1, the paper's claims checked against our metrics,
-the paper-versus-ours table (SPEC 9) and the list of filled-in choices (SPEC 8), rendered as
-``table1.csv``, ``table1.md`` and ``report.md``.
+the paper-versus-ours table (docs/model.md §9) and the list of filled-in choices
+(docs/model.md §8), rendered as ``table1.csv``, ``table1.md`` and ``report.md``.
 
 Every verdict is computed here from the measured metrics; nothing in the report is typed in by
 hand except the paper's own numbers (``PAPER``) and the prose around the figures.
@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import io
 
-# SPEC 9: the paper's reported numbers (Table 1 and the text of Section 5).
+# The paper's reported numbers (Table 1 and the text of Section 5; docs/model.md §9).
 PAPER = {
     "table1": {("proposed", 0): (0.32, 0.38, 7.85e-6), ("ntsmc", 0): (1.96, 2.05, 1.57e-3),
                ("proposed", 1): (0.28, 0.24, 1.20e-4), ("ntsmc", 1): (1.16, 1.27, 1.69e-3)},
@@ -150,7 +150,8 @@ def evaluate_claims(s: dict) -> list[dict]:
 
 
 def paper_vs_ours(s: dict) -> list[dict]:
-    """One row per number of SPEC 9: the paper's value, ours, their ratio."""
+    """One row per number the paper reports (docs/model.md §9): the paper's value, ours, their
+    ratio."""
     rows = []
     m = s["metrics"]
     for (ctrl, joint), values in PAPER["table1"].items():
@@ -175,8 +176,8 @@ def paper_vs_ours(s: dict) -> list[dict]:
 
 
 def discussions(s: dict) -> dict:
-    """The paragraphs the paper-versus-ours table points to: which unspecified choice (SPEC 8)
-    each kind of difference could come from, with the effects we measured."""
+    """The paragraphs the paper-versus-ours table points to: which unspecified choice
+    (docs/model.md §8) each kind of difference could come from, with the effects we measured."""
     m = s["metrics"]
 
     def per_link(run, key="steady_state_error", digits=3):
@@ -197,22 +198,22 @@ def discussions(s: dict) -> dict:
               "softer start (e.g. a torque limit: with 50 N m ours become "
               f"t_r = {per_link('proposed_limited', 'rise_time')} s, "
               f"t_s = {per_link('proposed_limited', 'settling_time')} s).",
-        "D2": "Comparison controller [15]: its gains are not given (SPEC 8.10); they set its "
-              f"speed and error. With K = 100 instead of 50: t_s = "
+        "D2": "Comparison controller [15]: its gains are not given (docs/model.md §8.10); "
+              "they set its speed and error. With K = 100 instead of 50: t_s = "
               f"{per_link('ntsmc_K100', 'settling_time')} s (default "
               f"{per_link('ntsmc', 'settling_time')} s), e_ss = {per_link('ntsmc_K100')} rad "
               f"(default {per_link('ntsmc')} rad).",
         "D3": "Steady-state error of the proposed law: it is set by what the network has to "
               "learn and how well its basis covers the inputs, three things the paper leaves "
-              "open: the external force (SPEC 8.4), the RBF centres (8.5) and the e'' source "
-              f"(8.8). Measured e_ss per link, default {per_link('proposed')} rad; "
+              "open: the external force (docs/model.md §8.4), the RBF centres (§8.5) and the "
+              f"e'' source (§8.8). Measured e_ss per link, default {per_link('proposed')} rad; "
               + "; ".join(parts) + " rad.",
         "D4": "Convergence time: our 'near zero' is the last exit from |e| < 1e-3 rad (a "
               "looser band gives earlier times). The paper's ~0.6 s from the closer starts is "
               "longer than ours, and longer than its own ~0.15 s from the farther start, which "
               "the bound T3 does not explain; a different band or plotting scale would.",
-        "D5": "T3 = T2 + T1/theta; theta is not given (SPEC 8.11) and was chosen to match the "
-              "paper's T3, so this ratio is 1 by construction.",
+        "D5": "T3 = T2 + T1/theta; theta is not given (docs/model.md §8.11) and was "
+              "chosen to match the paper's T3, so this ratio is 1 by construction.",
     }
 
 
@@ -231,7 +232,7 @@ def _t3(bounds, theta):
 
 
 def spec8_items(s: dict) -> list[dict]:
-    """Every filled-in choice of SPEC 8: what we chose and its measured effect."""
+    """Every filled-in choice (docs/model.md §8): what we chose and its measured effect."""
     ab = s["ablation_errors"]
     base = ab["proposed"]
 

@@ -1,5 +1,6 @@
 """The simulations behind ``ftsmc reproduce``: Section 5 of the paper plus the ablations of the
-choices we had to make (SPEC 8), each a named list of configuration overrides on the defaults.
+choices we had to make (docs/model.md §8), each a named list of configuration overrides on the
+defaults.
 
 Runs that differ only in array values share one compiled batch (see ``ftsmc_jax.many_runs``).
 """
@@ -38,7 +39,7 @@ RUNS = (
     PaperRun("proposed_limited", "proposed, |tau| <= 50 N m", LIMIT),
     PaperRun("ntsmc_limited", "comparison [15], |tau| <= 50 N m",
              LIMIT + ("controller.kind=ntsmc",)),
-    # Ablations of SPEC 8's unspecified choices.
+    # Ablations of the choices the paper leaves open (docs/model.md §8).
     PaperRun("force_0", "external force off (A = 0)", ("disturbance.amplitude=0.0",)),
     PaperRun("force_1", "external force doubled (A = 1 N)", ("disturbance.amplitude=1.0",)),
     PaperRun("centres_narrow", "RBF centres on [-0.5, 0.5]", ("rbf.centers=[-0.5, 0.5]",)),

@@ -1,4 +1,5 @@
-"""``ftsmc reproduce --out DIR``: Section 5 of Ma et al. (2026) with the SPEC defaults.
+"""The paper's Section 5 reproduced: ``run_reproduce(ReproduceSpec(), out_dir)`` (what
+``ftsmc reproduce --out DIR`` runs), with the paper's setup as the defaults.
 
 Writes ``fig2.png`` ... ``fig9.png`` (and torque-limited extras), ``table1.csv``,
 ``table1.md``, ``results.json`` (every number in the report), ``report.md`` and the sampled
@@ -7,22 +8,35 @@ with ``ftsmc_jax.metrics.metrics_from_samples``).
 """
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
+from pathlib import Path
+
+from ftsmc_jax import study
 
 from . import paper_report as report
 
 
-def add_arguments(p):
-    """The options of ``ftsmc reproduce`` (the command line is built in ``ftsmc_jax.cli``)."""
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--config", metavar="FILE", help="TOML base configuration for every run "
-                   "(default: the paper's)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override one key in every run (repeatable); e.g. a shorter "
-                        "simulation.t_final for a quick look")
-    p.add_argument("--workers", type=int, default=2,
-                   help="compiled groups run concurrently (default 2, one per core)")
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ReproduceSpec(study.ConfiguredSpec):
+    """What ``ftsmc reproduce`` is run with (field names = its options)."""
+
+    workers: int = 2                    # compiled groups run concurrently (one per core)
+
+    def check(self) -> None:
+        study.check_int(self.workers, "workers", minimum=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReproduceResult:
+    """What the run wrote to ``out_dir`` (``report.md``, ``results.json``, ...) and how many
+    of the paper's claims hold."""
+
+    out_dir: Path
+    claims_held: int
+    claims: int
+    figures: tuple[str, ...]
 
 
 def _log(text):
@@ -35,7 +49,7 @@ def summarise(results, cfg) -> dict:
     import numpy as np
 
     from ftsmc_jax.bounds import bounds_report
-    from ftsmc_jax.config import build_gains
+    from ftsmc_jax.builders import build_gains
 
     from .paper_runs import (
         RUNS,
@@ -78,32 +92,36 @@ def summarise(results, cfg) -> dict:
     return s
 
 
-def run(args) -> int:
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+def run_reproduce(spec: ReproduceSpec, out_dir, log=_log) -> ReproduceResult:
+    """Run the paper's experiments and write the report to ``out_dir`` (staged: nothing there
+    changes unless the whole run succeeds). A bad configuration raises a one-line
+    :class:`ConfigError` before any work. ``log`` gets progress lines (None: quiet)."""
+    spec.check()
+    base = spec.source.resolve()   # validates --config/--set up front
+    study.enable_precision()
     import numpy as np
 
     from ftsmc_jax._output import staged_output, write_json
-    from ftsmc_jax.config import resolve_config, to_toml
+    from ftsmc_jax.config import to_toml
     from ftsmc_jax.many_runs import simulate_many
 
     from . import paper_figures
     from .paper_runs import RUNS, run_configs
 
-    base = resolve_config(args.config, args.overrides)   # validates --config/--set up front
-    configs = run_configs(lambda ovs: resolve_config(args.config, ovs), args.overrides)
+    log = log or (lambda line: None)
+    configs = run_configs(lambda ovs: study.ConfigSource(spec.config, tuple(ovs)).resolve(),
+                          spec.overrides)
     grid_cfg = base["simulation"]
-    _log(f"ftsmc reproduce: {len(RUNS)} runs of {grid_cfg['t_final']:g} s "
-         f"(dt = {grid_cfg['dt']:g} s, {grid_cfg['precision']}), grouped into compiled batches")
+    log(f"ftsmc reproduce: {len(RUNS)} runs of {grid_cfg['t_final']:g} s "
+        f"(dt = {grid_cfg['dt']:g} s, {grid_cfg['precision']}), grouped into compiled batches")
     start = time.perf_counter()
-    results = simulate_many(configs, save=True, workers=args.workers, log=_log)
+    results = simulate_many(configs, save=True, workers=spec.workers, log=log)
     sim_s = time.perf_counter() - start
-    _log(f"  simulations done in {sim_s:.0f} s; writing figures and the report")
+    log(f"  simulations done in {sim_s:.0f} s; writing figures and the report")
 
     s = summarise(results, base)
     s["timing"] = {"simulation_s": sim_s}
-    with staged_output(args.out) as stage:
+    with staged_output(out_dir) as stage:
         (stage / "trajectories").mkdir()
         for name, r in results.items():
             np.savez(stage / "trajectories" / f"{name}.npz", **r.trajectory)
@@ -113,7 +131,7 @@ def run(args) -> int:
             stage / "fig_ablations.png",
             [(r.label, s["ablation_errors"][r.name]) for r in RUNS
              if "limited" not in r.name and not r.name.startswith("step")],
-            "Steady-state error of every run (SPEC 8 ablations)")
+            "Steady-state error of every run (the choices of docs/model.md §8)")
         figures.append("fig_ablations.png")
         (stage / "table1.csv").write_text(report.table1_csv(s["table1"]))
         (stage / "table1.md").write_text(report.table1_markdown(s["table1"]))
@@ -122,15 +140,16 @@ def run(args) -> int:
         s["figures"] = figures
         write_json(stage / "results.json", s)
         (stage / "report.md").write_text(render(s, base))
-    _log(f"  wrote {args.out} in {time.perf_counter() - start:.0f} s: report.md, table1.csv, "
-         f"table1.md, results.json, {len(figures)} figures, {len(results)} trajectories")
+    log(f"  wrote {out_dir} in {time.perf_counter() - start:.0f} s: report.md, table1.csv, "
+        f"table1.md, results.json, {len(figures)} figures, {len(results)} trajectories")
     held = sum(c["holds"] for c in s["claims"])
-    _log(f"  paper's claims: {held} of {len(s['claims'])} hold (see report.md)")
-    return 0
+    log(f"  paper's claims: {held} of {len(s['claims'])} hold (see report.md)")
+    return ReproduceResult(Path(out_dir), held, len(s["claims"]), tuple(figures))
 
 
 def render(s: dict, cfg: dict) -> str:
-    """report.md: figures with a paragraph each, the claims, paper vs ours, SPEC 8."""
+    """report.md: figures with a paragraph each, the claims, paper vs ours, the choices
+    the paper left open (docs/model.md §8)."""
     g = report._g
     m = s["metrics"]
     T = s["bounds"]
@@ -140,7 +159,8 @@ def render(s: dict, cfg: dict) -> str:
         "# Reproducing Ma et al. (2026), Section 5",
         "",
         f"Generated by `ftsmc reproduce` (horizon {t_final:g} s, dt = "
-        f"{cfg['simulation']['dt']:g} s, {cfg['simulation']['precision']}; SPEC defaults). "
+        f"{cfg['simulation']['dt']:g} s, {cfg['simulation']['precision']}; the paper's setup "
+        "unless overridden). "
         "Every number below is in `results.json`; the trajectories behind them are in "
         "`trajectories/`. Metrics are computed from the trajectories sampled every "
         f"{cfg['simulation']['save_every']:g} s with the definitions of `ftsmc_jax.metrics`: "
@@ -172,7 +192,7 @@ def render(s: dict, cfg: dict) -> str:
             lines.append(f"| {i + 1} | {label} | {g(r['rise_time'][i], 4)} | "
                          f"{g(r['settling_time'][i], 4)} | {g(r['steady_state_error'][i])} | "
                          f"{g(r['peak_torque'][i])} |")
-    lines += ["", "## Paper versus ours (every number of SPEC 9)", "",
+    lines += ["", "## Paper versus ours (every number the paper reports)", "",
               "| quantity | paper | ours | ours / paper | discussion |",
               "|---|---|---|---|---|"]
     for row in s["paper_vs_ours"]:
@@ -181,7 +201,7 @@ def render(s: dict, cfg: dict) -> str:
     lines.append("")
     for key, text in s["discussions"].items():
         lines += [f"- **{key}.** {text}"]
-    lines += ["", "## Fixed-time bounds (SPEC 5)", "",
+    lines += ["", "## Fixed-time bounds (paper (14), (19); docs/model.md §5)", "",
               "| | joint 1 | joint 2 |", "|---|---|---|",
               "| T1 reaching, paper (14) | " + " | ".join(f"{x:.6f}" for x in
                                                      T["reaching"]["paper"]) + " |",
@@ -196,7 +216,7 @@ def render(s: dict, cfg: dict) -> str:
               f"{T['total']['exact']:.6f} s); T3(theta = {T['network']['theta']}) = "
               f"{T['network']['T3']:.6f} s.", ""]
     lines += _figure_section(s, cfg)
-    lines += ["## Choices the paper left open (SPEC 8) and their measured effect", "",
+    lines += ["## Choices the paper left open (docs/model.md §8) and their measured effect", "",
               "| item | our choice | effect |", "|---|---|---|"]
     for it in s["spec8"]:
         lines.append(f"| {it['item']} | {it['choice']} | {it['effect']} |")
@@ -241,7 +261,7 @@ def _figure_section(s, cfg):
         "fig_limited_joint1.png": "Joint 1 tracking with the 50 N m limit.",
         "fig_limited_joint2.png": "Joint 2 tracking with the 50 N m limit.",
         "fig_ablations.png": "Steady-state error of every unlimited, step-free run: what each "
-                             "choice of SPEC 8 does to it.",
+                             "choice of docs/model.md §8 does to it.",
     }
     lines = ["## Figures", ""]
     for name in s["figures"]:

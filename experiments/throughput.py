@@ -1,40 +1,54 @@
-"""Forward throughput of the default loop (trajectory-steps per second), metrics-only output.
-
-    python -m experiments.throughput [--batch 1024] [--t-final 0.1] [--repeats 3]
+"""Forward throughput of the default loop (trajectory-steps per second), metrics-only output:
+``measure_throughput(ThroughputSpec())``, what ``ftsmc throughput`` prints.
 
 Compilation is excluded (AOT ``lower().compile()``); the figure is the median of the timed
-runs, each ended by ``block_until_ready``. The full benchmark harness comes with ``ftsmc bench``.
+runs, each ended by ``block_until_ready``. The full benchmark harness is ``ftsmc bench``.
 """
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import statistics
 import time
 
-import jax
+from ftsmc_jax import study
+
+PRECISIONS = ("float64", "float32")
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, default=1024)
-    parser.add_argument("--t-final", type=float, default=0.1)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--precision", choices=("float64", "float32"), default="float64")
-    args = parser.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ThroughputSpec:
+    """Field names = the ``ftsmc throughput`` options."""
+
+    batch: int = 1024
+    t_final: float = 0.1        # s, the paper's graded start included
+    repeats: int = 3
+    precision: str = "float64"
+
+    def check(self) -> None:
+        study.check_int(self.batch, "batch", minimum=1)
+        study.check_number(self.t_final, "t_final", above=0)
+        study.check_int(self.repeats, "repeats", minimum=1)
+        study.check_choice(self.precision, "precision", PRECISIONS, "precision")
+
+
+def measure_throughput(spec: ThroughputSpec) -> dict:
+    """Compile and time the batched loop; returns the device, the step count, the compile
+    time, the median wall time and the trajectory-steps per second."""
+    spec.check()
+    study.enable_precision()
+    import jax
     import jax.numpy as jnp
     import numpy as np
 
     from ftsmc_jax import batch_simulator, build_setup, resolve_config, stack_scenarios
-    from ftsmc_jax.config import build_scenario
+    from ftsmc_jax.builders import build_scenario
 
-    cfg = resolve_config(overrides=[f"simulation.t_final={args.t_final}",
-                                    f"simulation.precision={args.precision}",
-                                    ])
+    cfg = resolve_config(values={"simulation.t_final": spec.t_final,
+                                 "simulation.precision": spec.precision})
     setup = build_setup(cfg)
     rng = np.random.default_rng(0)
     scenarios = []
-    for i in range(args.batch):
+    for i in range(spec.batch):
         q0 = jnp.asarray(rng.uniform(-0.5, 0.5, 2), setup.dtype)
         scenarios.append(build_scenario(cfg, index=i).replace(q0=q0))
     batch = stack_scenarios(scenarios)
@@ -43,16 +57,12 @@ def main(argv=None):
     compiled = run.lower(setup.system, batch).compile()
     compile_s = time.perf_counter() - start
     times = []
-    for _ in range(args.repeats):
+    for _ in range(spec.repeats):
         start = time.perf_counter()
         jax.block_until_ready(compiled(setup.system, batch))
         times.append(time.perf_counter() - start)
     wall = statistics.median(times)
-    rate = args.batch * setup.grid.n_steps / wall
-    print(f"device {jax.devices()[0].device_kind}, jax {jax.__version__}, {args.precision}, "
-          f"batch {args.batch}, {setup.grid.n_steps} steps: compile {compile_s:.1f} s, "
-          f"median run {wall:.2f} s, {rate:.3g} trajectory-steps/s")
-
-
-if __name__ == "__main__":
-    main()
+    return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
+            "precision": spec.precision, "batch": spec.batch, "steps": setup.grid.n_steps,
+            "compile_s": compile_s, "wall_s": wall,
+            "traj_steps_per_s": spec.batch * setup.grid.n_steps / wall}

@@ -7,17 +7,19 @@ from .arm import Arm, ArmTerms, chain_terms, paper_arm, total_energy, two_link_t
 from .bounds import (bounds_report, exact_reaching_time, exact_sliding_time, exact_total_bound,
                      paper_network_bound, paper_reaching_bound, paper_sliding_bound,
                      paper_total_bound)
+from .builders import Setup, build_scenario, build_setup, build_system
 from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
-from .config import ConfigError, Setup, build_scenario, build_setup, build_system, resolve_config
-from .controllers import NTSMCGains
+from .config import ConfigError, resolve_config
+from .controllers import FTSMC, FTSMCRBF, NTSMC, Command, Controller, Measurement
 from .forces import ForceParams, external_force, sample_force, trajectory_key
-from .integrate import TimeGrid, rk4_step, time_grid
+from .grid import TimeGrid, time_grid
 from .metrics import MetricConfig, Metrics, metrics_from_samples
 from .network import RBFNetwork
 from .plant import PlantErrors
 from .reference import Reference, reference
 from .rollout import (Rollout, Trajectory, batch_simulator, make_simulator, stack_scenarios,
                       tracking_cost)
+from .steppers import rk4_step
 from .surface import Gains, reaching_law, sliding_surface
 
 __version__ = "0.1.0"
@@ -49,7 +51,12 @@ __all__ = [
     "build_setup",
     "build_system",
     "resolve_config",
-    "NTSMCGains",
+    "Command",
+    "Controller",
+    "FTSMC",
+    "FTSMCRBF",
+    "Measurement",
+    "NTSMC",
     "ForceParams",
     "external_force",
     "sample_force",

@@ -1,4 +1,5 @@
-"""Rigid planar serial arm: M(q) q'' + C(q, q') q' + G(q) = tau - J(q)^T f  (SPEC 1, paper (1)).
+"""Rigid planar serial arm: M(q) q'' + C(q, q') q' + G(q) = tau - J(q)^T f  (paper (1);
+docs/model.md §1).
 
 Two implementations of the same model:
 
@@ -57,7 +58,7 @@ def paper_arm(dtype=jnp.float64) -> Arm:
 
 # --------------------------------------------------------------------------- closed form
 def two_link_terms(arm: Arm, q, dq) -> ArmTerms:
-    """Closed-form M, C, G, J of the two-link arm (paper Section 5, SPEC 1)."""
+    """Closed-form M, C, G, J of the two-link arm (paper Section 5; docs/model.md §1)."""
     m1, m2 = arm.masses[0], arm.masses[1]
     l1, l2 = arm.lengths[0], arm.lengths[1]
     lc1, lc2 = arm.com[0], arm.com[1]

@@ -1,4 +1,4 @@
-"""Fixed-time settling bounds (paper (14), (19), (27); SPEC 5).
+"""Fixed-time settling bounds (paper (14), (19), (27); docs/model.md §5).
 
 The paper's bounds are conservative closed forms. The exact least upper bounds are the
 phase-time integrals ``T1* = int_0^inf dS / (k4 S^a2 + k5 S^b2)`` (reaching) and
@@ -75,7 +75,7 @@ def paper_total_bound(g: Gains):
 
 def paper_network_bound(g: Gains, theta):
     """T3 = max_i (T2_i + T4_i) with T4 = T1 / theta, paper (21), (27). theta in (0, 1) is not
-    given by the paper (SPEC 8.11); its T3 = 0.953 s implies theta ~ 0.548."""
+    given by the paper (docs/model.md §8.11); its T3 = 0.953 s implies theta ~ 0.548."""
     return jnp.max(paper_sliding_bound(g) + paper_reaching_bound(g) / theta)
 
 

@@ -1,4 +1,4 @@
-"""External force on the end effector (SPEC 3): f(t) in N, planar (x, y).
+"""External force on the end effector (docs/model.md §3): f(t) in N, planar (x, y).
 
 Every family is one smooth-or-stepped function of time with per-trajectory parameters:
 ``f(t) = sum_k a_k sin(w_k t + p_k) + sum_j s_j H(t - t_j)`` per axis. The families differ only
@@ -46,7 +46,7 @@ def _empty(dtype):
 
 
 def paper_force(amplitude, dtype=jnp.float64) -> ForceParams:
-    """The default force ``A [sin t, cos t]`` (the paper gives none; SPEC 8.4)."""
+    """The default force ``A [sin t, cos t]`` (the paper gives none; docs/model.md §8.4)."""
     parts = _empty(dtype)
     parts.update(amplitude=jnp.full((2, 1), amplitude, dtype), frequency=jnp.ones((2, 1), dtype),
                  phase=jnp.asarray([[0.0], [math.pi / 2]], dtype))

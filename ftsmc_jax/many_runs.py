@@ -16,10 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import Setup, build_setup
+from .builders import Setup, build_setup
+from .closed_loop import Outputs
 from .rollout import make_simulator
 
-SIGNALS = ("q", "dq", "q_ref", "e", "de", "tau", "S", "disturbance", "disturbance_estimate")
+#: the signals of a saved trajectory: every field of ``Outputs``
+SIGNALS = tuple(f.name for f in dataclasses.fields(Outputs))
 
 
 @dataclasses.dataclass

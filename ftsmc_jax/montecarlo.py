@@ -1,15 +1,31 @@
-"""The engine of a Monte Carlo study: compiled chunk evaluation sharded over local devices,
-atomic chunk files, and the merge into ``scenarios.csv`` / ``summary.json``.
+"""A Monte Carlo robustness study over random scenarios, streamed in chunks:
+``run_montecarlo(MonteCarloSpec(n=...), out_dir)`` (what ``ftsmc montecarlo`` runs).
 
-Results are a function of (configuration, distribution, seed, n) only: each scenario's
-randomness comes from its index, each lane of the vmapped loop computes independently of the
-others (verified bit for bit across batch sizes and positions), and the merge reads chunks
-in index order and formats every float with ``repr``.
+Scenario ``i`` draws its initial error, force and plant errors from ``fold_in(seed, i)``
+(``ftsmc_jax.scenarios``); chunks of scenarios run through the metrics-only loop, sharded over
+the local devices, and each finished chunk is written atomically to ``DIR/chunks/``. Killed at
+any moment, a resumed run computes only the missing chunks; the merge then writes
+``scenarios.csv`` and ``summary.json``, byte for byte what an uninterrupted run writes, plus
+figures and ``run_info.json`` (timings and devices: the only file that differs between runs).
+
+Several processes (``num_processes=P, process_id=I``, optionally under
+``jax.distributed.initialize`` with a ``coordinator`` HOST:PORT) each take the chunks
+``c % P == I`` of the same output folder; process 0 waits for all of them and merges.
+
+Results are a function of (configuration, distribution, seed, n) only, never of the chunk
+size, the device count or the number of processes: each scenario's randomness comes from its
+index, and each scenario is computed in a fixed lane of a fixed, index-aligned slice (see
+:meth:`StudyRunner.evaluate`); the merge reads chunks in index order and formats every float
+with ``repr``.
 """
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import json
+import os
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -18,49 +34,220 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import study
 from ._output import json_safe, write_npz_atomic, write_text_atomic
 from .bounds import bounds_report
-from .config import build_gains, build_setup
+from .builders import build_gains, build_setup
+from .config import ConfigError
+from .closed_loop import Outputs
+from .forces import FAMILIES
 from .metrics import METRIC_NAMES
 from .rollout import make_simulator
-from .scenarios import ScenarioDistribution, draw_scenario
+from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .stats import describe, wilson_interval
 
 DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
                "gravity_error")
+MANIFEST = "manifest.json"
 
-
+# The widest slice of scenarios one compiled call evaluates. Up to 1024 lanes every lane's
+# result was found independent of the batch size; a 4096-lane batch compiles differently.
 MAX_LANES = 1024
+# What the size check assumes: a float in scenarios.csv as ``repr`` text and a comma (about
+# 25 bytes), and in memory or in a chunk file as 8 bytes.
+TEXT_BYTES_PER_VALUE = 25
+ARRAY_BYTES_PER_VALUE = 8
 
 
-def _round_up(x, m):
-    return -(-x // m) * m
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class MonteCarloSpec(study.ConfiguredSpec):
+    """Everything a Monte Carlo study is run with (field names = the ``ftsmc montecarlo``
+    options); the defaults are the command line's."""
+
+    n: int                                   # number of scenarios
+    seed: int = 0                            # study seed
+    chunk: int = 1024                        # scenarios per chunk file
+    resume: bool = False                     # continue a killed run in the output folder
+    region: str = "ball"                     # initial error region: ball | box
+    e0: float = 0.5                          # initial error radius, rad
+    de0: float = 0.5                         # initial error-rate radius, rad/s
+    force: str = "multisine"                 # force family (ftsmc_jax.forces.FAMILIES)
+    force_amplitude: tuple[float, float] = (0.0, 1.0)   # force amplitude range, N
+    plant_error: tuple[float, float] = (0.0, 0.4)       # range of each model-error fraction
+    torque_limit: float | None = None        # N m; None: the configuration's (0 = none)
+    t_final: float = 2.0                     # horizon, s
+    keep: int = 4                            # full trajectories kept for the figures
+    num_processes: int = 1
+    process_id: int = 0
+    coordinator: str | None = None           # HOST:PORT for jax.distributed.initialize
+    wait: float = 3600.0                     # process 0: seconds to wait for the others
+
+    def check(self) -> None:
+        """One-line :class:`ConfigError` naming the first bad option."""
+        study.check_int(self.n, "n", minimum=1)
+        study.check_int(self.chunk, "chunk", minimum=1)
+        study.check_int(self.seed, "seed", minimum=0)
+        study.check_choice(self.region, "region", REGIONS, "region")
+        study.check_choice(self.force, "force", FAMILIES, "force family")
+        study.check_number(self.e0, "e0", at_least=0)
+        study.check_number(self.de0, "de0", at_least=0)
+        study.check_range(self.force_amplitude, "force_amplitude", at_least=0)
+        study.check_range(self.plant_error, "plant_error", above=-1,
+                          what=" (the true mass must stay positive)")
+        if self.torque_limit is not None:
+            study.check_number(self.torque_limit, "torque_limit", at_least=0)
+        study.check_number(self.t_final, "t_final", above=0)
+        study.check_int(self.keep, "keep", minimum=0)
+        study.check_int(self.num_processes, "num_processes", minimum=1)
+        study.check_int(self.process_id, "process_id", minimum=0,
+                        maximum=self.num_processes - 1)
+        study.check_number(self.wait, "wait", at_least=0)
+
+    def resolve(self) -> dict:
+        """The study's configuration: the base with its horizon and torque limit."""
+        values = {"simulation.t_final": self.t_final}
+        if self.torque_limit is not None:
+            values["controller.torque_limit"] = self.torque_limit
+        return self.source.resolve(values=values)
+
+    def distribution(self, cfg: dict) -> ScenarioDistribution:
+        return ScenarioDistribution.from_config(
+            cfg, region=self.region, e0=self.e0, de0=self.de0, force=self.force,
+            force_amplitude=self.force_amplitude, plant_error=self.plant_error)
+
+    def manifest(self, cfg: dict) -> dict:
+        """Everything that determines the results (compared when a run is resumed)."""
+        return {"n": self.n, "seed": self.seed, "chunk": self.chunk,
+                "num_processes": self.num_processes, "region": self.region,
+                "e0": self.e0, "de0": self.de0, "force": self.force,
+                "force_amplitude": list(self.force_amplitude),
+                "plant_error": list(self.plant_error), "t_final": self.t_final,
+                "keep": self.keep, "config": cfg}
+
+
+@dataclasses.dataclass(frozen=True)
+class MonteCarloResult:
+    """What a study wrote: ``out_dir`` with ``scenarios.csv`` and ``summary.json`` (the summary
+    and failure rate are None on a process other than 0, which only computes chunks)."""
+
+    out_dir: Path
+    n: int
+    chunks_computed: int
+    failure_rate: float | None
+    summary: dict | None
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResult:
+    """Run (or resume) the study ``spec`` in ``out_dir``. Bad options, a folder that holds a
+    different study, or a scenario table that cannot fit this machine raise a one-line
+    :class:`ConfigError` before anything is computed or written. ``log`` gets progress lines
+    (None: quiet)."""
+    spec.check()
+    cfg = spec.resolve()
+    check_fits(spec.n, len(cfg["arm"]["masses"]), out_dir)
+    study.prepare_output(out_dir, spec.manifest(cfg), resume=spec.resume,
+                         manifest_path=Path(out_dir) / "chunks" / MANIFEST,
+                         what="Monte Carlo run", shared=spec.num_processes > 1)
+    if spec.coordinator:
+        jax.distributed.initialize(coordinator_address=spec.coordinator,
+                                   num_processes=spec.num_processes,
+                                   process_id=spec.process_id)
+    study.enable_precision()
+    log = log or (lambda line: None)
+    runner = StudyRunner(cfg, spec, out_dir)
+    start = time.perf_counter()
+    computed = runner.run_my_chunks(progress=_progress_printer(runner, log))
+    sim_s = time.perf_counter() - start
+    if spec.process_id != 0:
+        log(f"ftsmc montecarlo: process {spec.process_id} wrote {computed} chunks in "
+            f"{sim_s:.0f} s; process 0 merges")
+        return MonteCarloResult(Path(out_dir), spec.n, computed, None, None)
+    runner.wait_for_all(spec.wait)
+    summary = runner.merge(sim_s, computed)
+    log(f"ftsmc montecarlo: wrote {out_dir}/scenarios.csv, summary.json and figures "
+        f"({spec.n} scenarios)")
+    return MonteCarloResult(Path(out_dir), spec.n, computed, summary["failure"]["rate"],
+                            summary)
+
+
+# ----------------------------------------------------------------------------- size check
+def csv_columns(n_joints: int) -> list[str]:
+    """The columns of ``scenarios.csv``."""
+    cols = ["index"]
+    cols += [f"e0_{j + 1}" for j in range(n_joints)]
+    cols += [f"de0_{j + 1}" for j in range(n_joints)]
+    cols += ["e0_norm", "force_amplitude", "mass_error", "coriolis_error", "gravity_error"]
+    cols += [f"{m}_{j + 1}" for m in METRIC_NAMES for j in range(n_joints)]
+    cols += ["diverged", "failed"]
+    return cols
+
+
+def _size(n_bytes: float) -> str:
+    for unit, scale in (("PiB", 2**50), ("TiB", 2**40), ("GiB", 2**30)):
+        if n_bytes >= scale:
+            return f"{n_bytes / scale:.3g} {unit}"
+    return f"{n_bytes / 2**20:.3g} MiB"
+
+
+def check_fits(n: int, n_joints: int, out_dir) -> None:
+    """Refuse (one-line :class:`ConfigError` naming ``--n``) a study whose scenario table
+    cannot fit this machine: the merge holds every chunk's arrays and the text of
+    ``scenarios.csv`` (twice: its lines and the joined file) in memory, and the disk keeps
+    the chunk files and the table."""
+    values = n * len(csv_columns(n_joints))
+    text = values * TEXT_BYTES_PER_VALUE
+    arrays = values * ARRAY_BYTES_PER_VALUE
+    memory_needed, disk_needed = arrays + 2 * text, arrays + text
+    memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    parent = Path(out_dir).absolute()
+    while not parent.exists():
+        parent = parent.parent
+    disk = shutil.disk_usage(parent).free
+    if memory_needed > memory or disk_needed > disk:
+        raise ConfigError(
+            f"--n {n}: the scenario table ({_size(text)} of scenarios.csv, "
+            f"{_size(arrays)} of arrays) cannot fit this machine: the merge needs about "
+            f"{_size(memory_needed)} of memory ({_size(memory)} here) and "
+            f"{_size(disk_needed)} of disk ({_size(disk)} free at {parent})")
+
+
+# ----------------------------------------------------------------------------- the engine
+def lane_count(n: int, max_lanes: int = MAX_LANES) -> int:
+    """The width of a slice: the next power of two >= n, at most ``max_lanes`` (a function
+    of n only, so every chunking compiles the same program)."""
+    return min(max_lanes, 1 << max(0, (n - 1).bit_length()))
+
+
+def slice_indices(w: int, lanes: int, n: int) -> np.ndarray:
+    """The scenario indices evaluated by slice ``w``: ``w * lanes ...`` in lane order, the
+    lanes past the last scenario filled with ``n - 1`` (their results are discarded)."""
+    return np.minimum(np.arange(w * lanes, (w + 1) * lanes), n - 1).astype(np.int32)
 
 
 class StudyRunner:
-    """One study in one output folder (``args`` as parsed by ``ftsmc montecarlo``)."""
+    """The engine of one study in one output folder: compiled slice evaluation sharded over
+    local devices, atomic chunk files, and the merge into ``scenarios.csv`` /
+    ``summary.json``. ``max_lanes`` is the widest slice (tests use narrow ones)."""
 
-    def __init__(self, cfg: dict, args):
+    def __init__(self, cfg: dict, spec: MonteCarloSpec, out_dir, max_lanes: int = MAX_LANES):
         self.cfg = cfg
         self.setup = build_setup(cfg)
-        self.n, self.seed, self.chunk = args.n, args.seed, args.chunk
-        self.t_final = args.t_final
-        self.keep = min(args.keep, args.n)
-        self.out = Path(args.out)
+        self.n, self.seed, self.chunk = spec.n, spec.seed, spec.chunk
+        self.t_final = spec.t_final
+        self.keep = min(spec.keep, spec.n)
+        self.out = Path(out_dir)
         self.chunk_dir = self.out / "chunks"
-        self.process_id, self.num_processes = args.process_id, args.num_processes
-        d = cfg["disturbance"]
-        self.dist = ScenarioDistribution(
-            region=args.region, e0=args.e0, de0=args.de0, force=args.force,
-            force_amplitude=tuple(args.force_amplitude), plant_error=tuple(args.plant_error),
-            components=d["components"], frequency_band=tuple(d["frequency_band"]),
-            steps=d["steps"], t_final=args.t_final)
+        self.process_id, self.num_processes = spec.process_id, spec.num_processes
+        self.dist = spec.distribution(cfg)
         self.n_chunks = -(-self.n // self.chunk)
         self.devices = jax.local_devices()
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), ("batch",))
-        # the compiled batch: a function of n only (see evaluate)
-        self.lanes = min(MAX_LANES, 1 << max(0, (self.n - 1).bit_length()))
+        self.lanes = lane_count(self.n, max_lanes)
         self.already_done = sum(self._chunk_path(c).exists() for c in range(self.n_chunks))
         self._compiled = {}
 
@@ -76,32 +263,38 @@ class StudyRunner:
 
         return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
-    def evaluate(self, indices: np.ndarray):
-        """Draws and metrics (dicts of numpy arrays) of the scenarios ``indices``.
+    def evaluate(self, start: int, stop: int) -> dict:
+        """Draws and metrics (dicts of numpy arrays) of the scenarios ``start .. stop - 1``.
 
-        They are computed in slices of a fixed ``lanes`` trajectories (the last one padded),
-        ``n_devices`` slices at a time, one per device. The compiled shape depends on ``n``
-        only, never on the chunk size or the device count: XLA CPU compiles a 4096-lane
-        batch differently from a 1000- or 1024-lane one, and the results (even the random
-        draws) then differ in the last bits (measured); up to 1024 lanes every lane's result
-        was found independent of the batch size and of its position in the batch."""
-        count = len(indices)
-        group = self.lanes * self.n_devices
-        size = _round_up(count, group)
-        padded = np.concatenate([indices, np.full(size - count, indices[-1])]).astype(np.int32)
+        Scenario ``i`` is always computed in lane ``i % lanes`` of slice ``i // lanes``, and
+        a slice always holds the same indices (:func:`slice_indices`), whatever the chunk:
+        XLA CPU's results depend in the last bits on a lane's position, so a chunk that is
+        not made of whole slices evaluates every slice it overlaps and keeps its own lanes.
+        The compiled shape (``lanes``) depends on ``n`` only, never on the chunk size or the
+        device count (a 4096-lane batch compiles differently from a 1024-lane one, and even
+        the random draws then differ in the last bits); ``n_devices`` slices run at a time,
+        one per device."""
+        first, last = start // self.lanes, (stop - 1) // self.lanes
+        slices = list(range(first, last + 1))
+        # whole groups of one slice per device (the last group padded with its last slice)
+        slices += [last] * (-len(slices) % self.n_devices)
         fn = self._compiled.setdefault("metrics", self._study_fn())
-        parts = [self._sharded_call(fn, padded[k:k + group]) for k in range(0, size, group)]
+        group = self.lanes * self.n_devices
+        indices = np.concatenate([slice_indices(w, self.lanes, self.n) for w in slices])
+        parts = [self._sharded_call(fn, indices[k:k + group])
+                 for k in range(0, len(indices), group)]
         draw, metrics = jax.tree_util.tree_map(
             lambda *a: np.concatenate([np.asarray(x) for x in a]), *parts)
-        out = {"index": np.asarray(indices, np.int64)}
+        lo, hi = start - first * self.lanes, stop - first * self.lanes
+        out = {"index": np.arange(start, stop, dtype=np.int64)}
         for f in DRAW_FIELDS:
-            out[f] = np.asarray(getattr(draw, f))[:count]
+            out[f] = np.asarray(getattr(draw, f))[lo:hi]
         for name in METRIC_NAMES + ("diverged",):
-            out[name] = np.asarray(getattr(metrics, name))[:count]
+            out[name] = np.asarray(getattr(metrics, name))[lo:hi]
         return out
 
     def _sharded_call(self, fn, indices):
-        """``fn(system, indices)`` with the batch split over the local devices, one share
+        """``fn(system, indices)`` with the batch split over the local devices, one slice
         per device, the outputs assembled into arrays sharded over the mesh's batch axis.
 
         Each device runs the single-device program on its share (dispatched from one thread
@@ -135,20 +328,22 @@ class StudyRunner:
     def my_chunks(self):
         return [c for c in range(self.n_chunks) if c % self.num_processes == self.process_id]
 
-    def run_my_chunks(self, log=None) -> int:
+    def run_my_chunks(self, progress=None) -> int:
+        """Compute and write this process's missing chunks; ``progress(done, total, chunk)``
+        after each. Returns how many were computed."""
         for stale in self.chunk_dir.glob(".*.tmp*"):   # a write cut short by a kill
             stale.unlink(missing_ok=True)
         todo = [c for c in self.my_chunks() if not self._chunk_path(c).exists()]
         total = sum(min(self.chunk, self.n - c * self.chunk) for c in todo)
         done = 0
         for c in todo:
-            indices = np.arange(c * self.chunk, min(self.n, (c + 1) * self.chunk))
-            result = self.evaluate(indices)
+            start, stop = c * self.chunk, min(self.n, (c + 1) * self.chunk)
+            result = self.evaluate(start, stop)
             # atomic: a chunk file is either whole or absent
             write_npz_atomic(self._chunk_path(c), **result)
-            done += len(indices)
-            if log:
-                log(done, total, c)
+            done += stop - start
+            if progress:
+                progress(done, total, c)
         return len(todo)
 
     def wait_for_all(self, timeout_s: float):
@@ -173,13 +368,7 @@ class StudyRunner:
         return data["diverged"].astype(bool) | not_settled
 
     def csv_text(self, data) -> str:
-        n_joints = data["e0"].shape[1]
-        cols = ["index"]
-        cols += [f"e0_{j + 1}" for j in range(n_joints)]
-        cols += [f"de0_{j + 1}" for j in range(n_joints)]
-        cols += ["e0_norm", "force_amplitude", "mass_error", "coriolis_error", "gravity_error"]
-        cols += [f"{m}_{j + 1}" for m in METRIC_NAMES for j in range(n_joints)]
-        cols += ["diverged", "failed"]
+        cols = csv_columns(data["e0"].shape[1])
         failed = self.failed(data)
         e0_norm = np.sqrt(np.sum(data["e0"] ** 2, axis=1))
         lines = [",".join(cols)]
@@ -230,16 +419,19 @@ class StudyRunner:
         })
 
     def kept_trajectories(self) -> dict | None:
+        """Every signal of the first ``keep`` scenarios (for the figures)."""
         if self.keep == 0:
             return None
         fn = self._study_fn(save=True)
         draw, traj = fn(self.setup.system, jnp.arange(self.keep, dtype=jnp.int32))
         out = {"t": np.asarray(traj.t[0])}
-        for key in ("q", "q_ref", "e", "tau", "S"):
-            out[key] = np.asarray(getattr(traj.outputs, key))
+        for f in dataclasses.fields(Outputs):
+            out[f.name] = np.asarray(getattr(traj.outputs, f.name))
         return out
 
-    def merge(self, simulation_s: float, computed_chunks: int):
+    def merge(self, simulation_s: float, computed_chunks: int) -> dict:
+        """Write ``scenarios.csv``, ``summary.json``, the figures and ``run_info.json``;
+        returns the summary."""
         from ._output import write_json
         from .montecarlo_figures import write_figures
 
@@ -260,4 +452,27 @@ class StudyRunner:
                                  min(self.n, computed_chunks * self.chunk) * steps
                                  / max(simulation_s, 1e-9)),
             "figures": figures, "jax_version": jax.__version__})
+        return summary
 
+
+def _progress_printer(runner: StudyRunner, log):
+    tty = log is _stderr and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    log(f"ftsmc montecarlo: {runner.n} scenarios x {runner.t_final:g} s in "
+        f"{runner.n_chunks} chunks of {runner.chunk} on {runner.n_devices} device(s); "
+        f"{runner.already_done} chunks already done")
+
+    def progress(done_scenarios, todo_scenarios, chunk_index):
+        elapsed = time.perf_counter() - t0
+        rate = done_scenarios / elapsed if elapsed > 0 else 0.0
+        left = (todo_scenarios - done_scenarios) / rate if rate > 0 else float("nan")
+        width = 30
+        filled = int(width * done_scenarios / max(1, todo_scenarios))
+        line = (f"  [{'#' * filled}{'.' * (width - filled)}] {done_scenarios}/{todo_scenarios}"
+                f" scenarios, {rate:.1f}/s, {left:.0f} s left (chunk {chunk_index})")
+        if tty:
+            print("\r" + line, end="\n" if done_scenarios >= todo_scenarios else "",
+                  file=sys.stderr, flush=True)
+        else:
+            log(line)
+    return progress

@@ -1,4 +1,4 @@
-"""Adaptive RBF network (paper Section 4, SPEC 4).
+"""Adaptive RBF network (paper Section 4; docs/model.md §4).
 
 ``psi_j(Z) = exp(-||Z - c_j||^2 / (2 b^2))``; the estimate of the composite disturbance is
 ``W^T psi(Z)``; the weights follow the sigma-modified law (22),
@@ -20,7 +20,7 @@ from .plant import solve_small
 @pytree_dataclass
 class RBFNetwork:
     """centers: (nodes,) the value c_j that every input component of centre j takes (the
-    convention of Liu's RBF-control book; the paper gives no centres, SPEC 8.5);
+    convention of Liu's RBF-control book; the paper gives no centres, docs/model.md §8.5);
     width, gamma, sigma: () scalars."""
 
     centers: jax.Array
@@ -53,6 +53,6 @@ def disturbance_estimate(Wt, psi):
 
 
 def adaptive_law(net: RBFNetwork, Wt, psi, S, M0):
-    """Paper (22) with sigma-modification (minus sign, SPEC 8.7), for the transposed weights:
-    ``Wt' = Gamma ((M0^-1 S) psi^T - sigma Wt)``, (n, nodes)."""
+    """Paper (22) with sigma-modification (minus sign, docs/model.md §8.7), for the transposed
+    weights: ``Wt' = Gamma ((M0^-1 S) psi^T - sigma Wt)``, (n, nodes)."""
     return net.gamma * (solve_small(M0, S)[:, None] * psi[None, :] - net.sigma * Wt)

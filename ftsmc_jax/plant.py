@@ -1,4 +1,5 @@
-"""True plant with fractional model errors and the composite disturbance (SPEC 2, paper (2)-(3)).
+"""True plant with fractional model errors and the composite disturbance (paper (2)-(3);
+docs/model.md §2).
 
 The true arm is ``M = (1 + dM) M0``, ``C = (1 + dC) C0``, ``G = (1 + dG) G0``. Written in
 nominal terms, ``M0 q'' + C0 q' + G0 = tau + w``.

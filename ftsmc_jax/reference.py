@@ -1,10 +1,11 @@
-"""Reference joint trajectories (SPEC 3).
+"""Reference joint trajectories (docs/model.md §3).
 
 One family covers the paper's reference and its variants:
 ``q_d(t) = offset + amplitude * sin(frequency * t + phase) + step_size * H(t - step_time)``.
 The paper's reference is ``[0.14 sin(0.5 t), 0.14 cos(0.5 t)]`` (phase pi/2 on joint 2). The
-step experiment of Figs. 8-9 adds +0.05 rad at t = 20 s to both joints (our choice, SPEC 8.9);
-its derivatives ignore the step's Dirac impulse, as a controller fed a step command does.
+step experiment of Figs. 8-9 adds +0.05 rad at t = 20 s to both joints (our choice,
+docs/model.md §8.9); its derivatives ignore the step's Dirac impulse, as a controller fed a
+step command does.
 """
 from __future__ import annotations
 

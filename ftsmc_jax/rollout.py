@@ -1,4 +1,4 @@
-"""Rollouts: the closed loop integrated over a :class:`~ftsmc_jax.integrate.TimeGrid`.
+"""Rollouts: the closed loop integrated over a :class:`~ftsmc_jax.grid.TimeGrid`.
 
 ``make_simulator`` returns a pure function ``run(system, scenario)`` for one trajectory; wrap it
 in ``jax.vmap`` over scenarios (and ``jax.jit``) for batches — :func:`batch_simulator` does both.
@@ -15,10 +15,11 @@ import jax
 import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
-from .closed_loop import (LoopState, Outputs, Scenario, System, chart_gamma, chart_offset,
-                          chart_rhs, closed_loop_rhs, initial_state)
-from .integrate import TimeGrid, rk4_step
+from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
+from .grid import TimeGrid
 from .metrics import MetricConfig, Metrics, metrics_finalize, metrics_init, metrics_update
+from .steppers import DEFAULT_STEPPER
+from .surface_chart import chart_step
 
 
 @pytree_dataclass
@@ -45,8 +46,11 @@ def _select(flag, new, old):
 
 def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(), *,
                    save: bool = False, unroll: int = 1, checkpoint: bool = False,
-                   progress=None, progress_updates: int = 50):
+                   progress=None, progress_updates: int = 50, stepper=DEFAULT_STEPPER):
     """A pure ``run(system, scenario) -> Rollout`` for one trajectory on ``grid``.
+
+    ``stepper`` integrates each step (the contract is in ``ftsmc_jax.steppers``; RK4 by
+    default). Controllers that ``use_surface_chart`` are stepped in the chart.
 
     ``checkpoint=True`` rematerialises each step in reverse mode (memory ~ state per step
     instead of every RK4 stage). ``progress``: optional host callable ``progress(cell)``
@@ -63,16 +67,11 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
             return closed_loop_rhs(system, scenario, t, x)
 
         def step(x, acc, t, h):
-            if system.controller == "ntsmc":
-                x1, out = rk4_step(fun, t, x, h)
-            else:   # integrate in the surface chart (see closed_loop.chart_rhs)
-                # with a torque limit the chart depends on which torques are clipped now
-                torque = (fun(t, x)[1].tau if system.torque_limited else None)
-                gamma = chart_gamma(system, scenario, torque)
-                y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
-                y1, out = rk4_step(lambda s, v: chart_rhs(system, scenario, gamma, s, v),
-                                   t, y, h)
-                x1 = y1.replace(dq=y1.dq - chart_offset(system, t + h, y1.q, gamma))
+            if system.controller.uses_surface_chart:
+                x1, out = chart_step(stepper, system, scenario, t, x, h)
+            else:
+                x1, out = stepper(fun, t, x, h)
+            # out is the signals at (t, x): the metrics' left-point rule over [t, t + h]
             return x1, metrics_update(metric_config, steady_start, acc, t, h, out, x), out
 
         if checkpoint:

@@ -17,6 +17,8 @@ from .plant import PlantErrors
 from .reference import reference
 
 REGIONS = ("ball", "box")
+# the fields of ScenarioDistribution that ``from_config`` reads from the configuration
+CONFIG_FIELDS = ("components", "frequency_band", "steps", "t_final")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +42,23 @@ class ScenarioDistribution:
     frequency_band: tuple[float, float] = (0.1, 5.0)
     steps: int = 3
     t_final: float = 2.0
+
+    @classmethod
+    def from_config(cls, cfg: dict, **options) -> "ScenarioDistribution":
+        """The distribution of a study on the resolved configuration ``cfg``: the force
+        generator's settings (``components``, ``frequency_band``, ``steps`` of
+        ``[disturbance]``) and the horizon (``simulation.t_final``) come from ``cfg``;
+        ``options`` sets the study's own fields (``region``, ``e0``, ``de0``, ``force``,
+        ``force_amplitude``, ``plant_error``; the others keep their defaults)."""
+        taken = sorted(set(options) & set(CONFIG_FIELDS))
+        if taken:
+            raise TypeError(f"{', '.join(taken)}: taken from the configuration, not options")
+        d = cfg["disturbance"]
+        ranges = {k: tuple(v) for k, v in options.items()
+                  if k in ("force_amplitude", "plant_error")}
+        return cls(**{**options, **ranges}, components=d["components"],
+                   frequency_band=tuple(d["frequency_band"]), steps=d["steps"],
+                   t_final=cfg["simulation"]["t_final"])
 
     def __post_init__(self):
         if self.region not in REGIONS:

@@ -1,4 +1,4 @@
-"""Fixed-time sliding surface and reaching law (paper Section 3, SPEC 4)."""
+"""Fixed-time sliding surface (8) and reaching law (9) (paper Section 3; docs/model.md §4)."""
 from __future__ import annotations
 
 import jax

@@ -1,5 +1,5 @@
-"""An independent NumPy implementation of the paper's closed loop, written from SPEC 1-4
-without importing ftsmc_jax, for checking the JAX simulator against scipy's integrators.
+"""An independent NumPy implementation of the paper's closed loop, written from docs/model.md
+§1-4 without importing ftsmc_jax, for checking the JAX simulator against scipy's integrators.
 
 State vector: [q (2), dq (2), z (2), W (nodes x 2, row-major)].
 """

@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 from conftest import SEED
 from ftsmc_jax import (build_setup, make_simulator, paper_arm, resolve_config, rk4_step,
                        stack_scenarios, two_link_terms)
-from ftsmc_jax.config import build_scenario
+from ftsmc_jax.builders import build_scenario
 from ftsmc_jax.plant import PlantErrors, true_acceleration
 from reference_loop import initial_vector, make_rhs
 

@@ -6,7 +6,7 @@ import pytest
 
 from conftest import SEED
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
-from ftsmc_jax.config import build_scenario
+from ftsmc_jax.builders import build_scenario
 
 SETTINGS = ["simulation.t_final=0.02", "simulation.save_every=0.001",
             "disturbance.kind=multisine", "disturbance.amplitude=2.0", "disturbance.seed=11"]

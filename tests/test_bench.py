@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from experiments.bench import _setup
-from experiments.numpy_loop import NumpyLoop
+from ftsmc_experiments.bench import _setup
+from ftsmc_experiments.numpy_loop import NumpyLoop
 from ftsmc_jax import make_simulator
 
 import jax
@@ -27,9 +27,9 @@ def test_numpy_baseline_matches_the_simulator():
 
 @pytest.mark.slow
 def test_bench_json_contract():
-    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "bench", "--json", "--batch", "2",
-                           "--steps", "5", "--repeats", "1", "--precision", "float64"],
-                          capture_output=True, text=True, timeout=900)
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_experiments", "bench", "--json",
+                           "--batch", "2", "--steps", "5", "--repeats", "1", "--precision",
+                           "float64"], capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
     report = json.loads(proc.stdout)
     assert {"device", "jax_version", "results", "ratios"} <= set(report)
@@ -52,7 +52,7 @@ def test_ceiling_kernel_does_the_counted_work_in_one_pass():
     import jax
     import jax.numpy as jnp
 
-    from experiments.ceiling import MINIMAL_WORK, transcendental_step
+    from ftsmc_experiments.ceiling import MINIMAL_WORK, transcendental_step
 
     hlo = jax.jit(transcendental_step).lower(jnp.linspace(0.1, 1.0, 8)).compile().as_text()
 
@@ -66,7 +66,7 @@ def test_ceiling_kernel_does_the_counted_work_in_one_pass():
 
 
 def test_bench_rejects_bad_options():
-    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "bench", "--steps", "0"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_experiments", "bench", "--steps",
+                           "0"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "--steps" in proc.stderr
     assert proc.stderr.strip().count("\n") == 0

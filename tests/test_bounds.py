@@ -1,4 +1,5 @@
-"""Fixed-time bounds: closed forms against SPEC 5, exact integrals against scipy quadrature."""
+"""Fixed-time bounds: the closed forms of paper (14), (19), (27) against the values of
+docs/model.md §5, the exact integrals against scipy quadrature."""
 import json
 
 import jax.numpy as jnp
@@ -9,7 +10,7 @@ from scipy.integrate import quad
 from conftest import SEED
 from ftsmc_jax import (Gains, exact_reaching_time, exact_sliding_time, paper_network_bound,
                        paper_reaching_bound, paper_sliding_bound, paper_total_bound)
-from ftsmc_jax.cli import main
+from ftsmc_experiments.cli import main
 
 
 def paper_gains():

@@ -2,6 +2,7 @@
 (status 2, one line naming the key, no traceback, nothing written)."""
 import json
 import os
+import re
 import subprocess
 import sys
 import tomllib
@@ -9,7 +10,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from ftsmc_jax.cli import main
+from ftsmc_experiments.cli import main
 from ftsmc_jax.config import resolve_config
 
 SHORT = ["--set", "simulation.t_final=0.05", "--set", "simulation.save_every=0.005"]
@@ -74,6 +75,8 @@ BAD = [
     (["--set", "controller.kind=pid"], "controller.kind"),
     (["--set", "simulation.save_every=0.00007"], "simulation.save_every"),
     (["--set", "nodot=3"], "nodot"),
+    # samples that cannot fit in memory (1e12 of them): refused before any work
+    (["--set", "simulation.t_final=1e9"], "simulation.t_final"),
 ]
 
 
@@ -119,14 +122,14 @@ def test_failed_run_leaves_an_existing_output_untouched(capsys, simulated):
 
 def test_real_process_exit_status_and_no_traceback(tmp_path):
     out = tmp_path / "never"
-    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "simulate", "--set",
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_experiments", "simulate", "--set",
                            "controller.beta2=1", "--out", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "controller.beta2" in proc.stderr
     assert "Traceback" not in proc.stderr and not out.exists()
-    proc = subprocess.run([sys.executable, "-m", "ftsmc_jax", "simulate"], capture_output=True,
-                          text=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-m", "ftsmc_experiments", "simulate"],
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "--out" in proc.stderr
     assert proc.stderr.strip().count("\n") == 0
 
@@ -165,3 +168,49 @@ save_every = 0.005
     assert data["q"].shape == (5, 3) and np.all(np.isfinite(data["tau"]))
     written = tomllib.loads((out / "config.toml").read_text())
     assert written["arm"]["com"] == [0.2, 0.15, 0.125]
+
+
+# ----------------------------------------------------------------------------- layout
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+INSTALLED_AS = {"ftsmc_jax": "ftsmc_jax", "tuning": "ftsmc_tuning",
+                "experiments": "ftsmc_experiments"}
+
+
+def _sources(folder):
+    for dirpath, _, files in os.walk(os.path.join(ROOT, folder)):
+        for name in files:
+            if name.endswith(".py"):
+                path = os.path.join(dirpath, name)
+                with open(path) as f:
+                    yield os.path.relpath(path, ROOT), f.read()
+
+
+def test_pyproject_installs_every_package_under_its_prefixed_name():
+    with open(os.path.join(ROOT, "pyproject.toml"), "rb") as f:
+        setup = tomllib.load(f)["tool"]["setuptools"]
+    assert setup["package-dir"] == {new: old for old, new in INSTALLED_AS.items()}
+    found = set()
+    for folder, name in INSTALLED_AS.items():
+        for dirpath, _, files in os.walk(os.path.join(ROOT, folder)):
+            if "__init__.py" in files:
+                rel = os.path.relpath(dirpath, os.path.join(ROOT, folder))
+                found.add(name if rel == "." else f"{name}." + rel.replace(os.sep, "."))
+    assert set(setup["packages"]) == found
+    assert tomllib.loads(open(os.path.join(ROOT, "pyproject.toml")).read())[
+        "project"]["scripts"]["ftsmc"] == "ftsmc_experiments.cli:main"
+
+
+def test_layers_import_only_downward_and_argparse_lives_in_the_command_line():
+    upward = ("ftsmc_experiments", "ftsmc_tuning", "import experiments", "import tuning",
+              "from experiments", "from tuning")
+    for path, text in _sources("ftsmc_jax"):
+        assert not any(word in text for word in upward), path
+    for path, text in _sources("tuning"):
+        assert "ftsmc_experiments" not in text and "from experiments" not in text, path
+    for folder in ("ftsmc_jax", "tuning", "experiments"):
+        for path, text in _sources(folder):
+            if not path.startswith(os.path.join("experiments", "cli")):
+                assert not re.search(r"^\s*(import|from) argparse\b", text, re.M), path
+                # nothing imports the command line: it is the top layer
+                assert "from .cli" not in text or path.endswith("__main__.py"), path
+                assert "ftsmc_experiments.cli" not in text, path

@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from experiments.fixed_time import log_log_slope
-from ftsmc_jax.cli import main
+from ftsmc_experiments.cli import main
+from ftsmc_experiments.fixed_time import FixedTimeSpec, log_log_slope, run_fixed_time
+from ftsmc_jax import controllers
 
 pytestmark = pytest.mark.slow   # a whole study per module: the CI's slow step
 
@@ -73,3 +74,20 @@ def test_bad_options(bad, where, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and where in err[0]
     assert not (tmp_path / "x").exists()
+
+
+def test_one_python_call_on_a_spec_matches_the_command(tmp_path):
+    """No argparse: a spec and one function call give the command's bytes."""
+    spec = FixedTimeSpec(n=3, e0_min=0.01, e0_max=1.0, t_final=0.05, controllers=("ftsmc",))
+    result = run_fixed_time(spec, tmp_path / "python", log=None)
+    assert main(["fixed-time", "--n", "3", "--e0-min", "0.01", "--e0-max", "1", "--t-final",
+                 "0.05", "--controllers", "ftsmc", "--out", str(tmp_path / "cli")]) == 0
+    data = (tmp_path / "python" / "fixed_time.json").read_bytes()
+    assert data == (tmp_path / "cli" / "fixed_time.json").read_bytes()
+    assert set(result.sup_settling_time) == {"ftsmc/uncertain", "ftsmc/ideal"}
+    assert result.sup_settling_time["ftsmc/ideal"] == json.loads(data)["runs"]["ftsmc/ideal"][
+        "sup_settling_time"]
+
+
+def test_default_controllers_are_every_registered_one():
+    assert FixedTimeSpec().controllers == controllers.names()

@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from ftsmc_jax.config import build_setup, resolve_config
+from ftsmc_jax.builders import build_setup
+from ftsmc_jax.config import resolve_config
 from ftsmc_jax.rollout import make_simulator
 from ftsmc_jax.scenarios import ScenarioDistribution
-from tuning.floor import cost_floor, pointwise_floor, scenario_bounds
-from tuning.objective import scenario_batch
+from ftsmc_tuning.floor import cost_floor, pointwise_floor, scenario_bounds
+from ftsmc_tuning.objective import scenario_batch
 
 T_FINAL = 0.05
 
@@ -42,7 +43,7 @@ def limited_runs():
     sim = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config, save=True),
                            in_axes=(None, 0)))
     g = setup.system.gains
-    runs = {name: sim(setup.system.replace(gains=gains), scenarios) for name, gains in (
+    runs = {name: sim(setup.system.with_gains(gains), scenarios) for name, gains in (
         ("paper", g), ("half", g.replace(k1=g.k1 / 2, k2=g.k2 / 2, k3=g.k3 / 2)),
         ("aggressive", g.replace(k2=g.k2 * 16, k3=g.k3 * 16)))}
     return setup, scenarios, runs

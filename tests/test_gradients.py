@@ -8,7 +8,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios, tracking_cost
-from ftsmc_jax.config import build_scenario
+from ftsmc_jax.builders import build_scenario
 
 HORIZON = 0.5
 
@@ -20,7 +20,7 @@ def problem():
     theta0, unravel = ravel_pytree(setup.system.gains)
 
     def cost(theta, scenario):
-        return tracking_cost(run, setup.system.replace(gains=unravel(theta)), scenario)
+        return tracking_cost(run, setup.system.with_gains(unravel(theta)), scenario)
 
     return setup, cost, theta0
 
@@ -72,7 +72,7 @@ def test_grad_of_vmap_equals_vmap_of_grad():
     theta0, unravel = ravel_pytree(setup.system.gains)
 
     def cost(theta, scenario):
-        return tracking_cost(run, setup.system.replace(gains=unravel(theta)), scenario)
+        return tracking_cost(run, setup.system.with_gains(unravel(theta)), scenario)
 
     starts = [([0.2, 0.2], [0.0, 0.0]), ([0.1, 0.0], [0.3, -0.2]), ([-0.3, 0.4], [0.0, 1.0])]
     batch = stack_scenarios([build_scenario(resolve_config(base={"initial": {"q": q, "dq": d}}))

@@ -1,6 +1,7 @@
 """``ftsmc montecarlo``: results independent of chunking, devices and processes (byte for
 byte), a real kill followed by ``--resume``, the statistics, the scenario distribution and
 bad options."""
+import dataclasses
 import json
 import math
 import os
@@ -15,8 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftsmc_jax.cli import main
-from ftsmc_jax.config import build_setup, resolve_config
+from ftsmc_experiments.cli import main
+from ftsmc_jax.builders import build_setup
+from ftsmc_jax.config import ConfigError, resolve_config
+from ftsmc_jax.montecarlo import (MonteCarloSpec, StudyRunner, check_fits, run_montecarlo,
+                                  slice_indices)
 from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
 from ftsmc_jax.stats import describe, quantile_interval, wilson_interval
 
@@ -33,8 +37,8 @@ def _subprocess(args, devices=1, **kw):
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env["JAX_PLATFORMS"] = "cpu"
-    return subprocess.Popen([sys.executable, "-m", "ftsmc_jax", *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
+    return subprocess.Popen([sys.executable, "-m", "ftsmc_experiments", *args], cwd=ROOT,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -134,6 +138,99 @@ def test_bad_options_end_with_status_2(bad, where, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and where in err[0]
     assert not out.exists()
+
+
+def test_one_python_call_on_a_spec_gives_the_same_bytes(reference, tmp_path):
+    """No argparse: the spec and one function call run the same study as the command."""
+    out = tmp_path / "from_python"
+    result = run_montecarlo(MonteCarloSpec(n=N, seed=3, t_final=0.05, chunk=7, keep=0), out,
+                            log=None)
+    assert _files(out) == _files(reference)
+    summary = json.loads((reference / "summary.json").read_text())
+    assert result.n == N and result.summary == summary
+    assert result.failure_rate == summary["failure"]["rate"]
+
+
+# ----------------------------------------------------------------------------- chunking
+def _evaluate_in_chunks(runner, chunk):
+    parts = [runner.evaluate(start, min(runner.n, start + chunk))
+             for start in range(0, runner.n, chunk)]
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+@pytest.fixture(scope="module")
+def narrow_runner(tmp_path_factory):
+    """40 scenarios in 16-lane slices: three slices, the last one padded."""
+    spec = MonteCarloSpec(n=40, seed=9, t_final=0.01, keep=0)
+    cfg, compiled = spec.resolve(), {}
+
+    def make(chunk):
+        runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
+                             tmp_path_factory.mktemp("narrow"), max_lanes=16)
+        runner._compiled = compiled   # one compiled program for every chunking
+        return runner
+    return make
+
+
+def test_each_slice_holds_the_same_indices_for_any_chunking(narrow_runner, monkeypatch):
+    """What the compiled program sees: for every chunking, only whole index-aligned slices
+    (scenario i in lane i % 16 of slice i // 16), the last one padded with n - 1."""
+    canonical = [slice_indices(w, 16, 40) for w in range(3)]
+    assert canonical[2].tolist() == list(range(32, 40)) + [39] * 8
+    for chunk in (40, 16, 7, 13, 20, 3):
+        runner = narrow_runner(chunk)
+        seen = []
+        monkeypatch.setattr(runner, "_sharded_call",
+                            lambda fn, indices, r=runner: seen.append(indices.copy())
+                            or StudyRunner._sharded_call(r, fn, indices))
+        data = _evaluate_in_chunks(runner, chunk)
+        assert data["index"].tolist() == list(range(40))
+        for indices in seen:
+            assert any(np.array_equal(indices, c) for c in canonical), (chunk, indices)
+        # each chunk evaluates exactly the slices it overlaps
+        overlapped = sum(len(range(start // 16, (min(40, start + chunk) - 1) // 16 + 1))
+                         for start in range(0, 40, chunk))
+        assert len(seen) == overlapped, chunk
+
+
+def test_chunks_straddling_slices_give_the_same_bits(narrow_runner):
+    whole = narrow_runner(40)
+    expected = whole.csv_text(_evaluate_in_chunks(whole, 40))
+    for chunk in (7, 13, 20, 3):
+        runner = narrow_runner(chunk)
+        data = _evaluate_in_chunks(runner, chunk)
+        assert runner.csv_text(data) == expected, chunk
+
+
+@pytest.mark.slow
+def test_chunking_at_the_real_slice_width(tmp_path):
+    """1030 scenarios: two 1024-lane slices; chunks of 500 straddle the boundary."""
+    spec = MonteCarloSpec(n=1030, seed=11, t_final=0.002, keep=0)
+    cfg = spec.resolve()
+    texts = []
+    for chunk in (1030, 500):
+        runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk), tmp_path / str(chunk))
+        assert runner.lanes == 1024
+        texts.append(runner.csv_text(_evaluate_in_chunks(runner, chunk)))
+    assert texts[0] == texts[1]
+
+
+# ----------------------------------------------------------------------------- size check
+def test_a_table_that_cannot_fit_is_refused_at_once(tmp_path, capsys):
+    out = tmp_path / "never"
+    start = time.monotonic()
+    assert main(["montecarlo", "--n", "1000000000000", "--out", str(out)]) == 2
+    assert time.monotonic() - start < 30
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ftsmc: error: --n 1000000000000")
+    assert "TiB" in err[0]
+    assert not out.exists() and os.listdir(tmp_path) == []
+
+
+def test_the_size_check_passes_a_table_that_fits(tmp_path):
+    check_fits(100_000, 2, tmp_path / "a" / "b")   # ~80 MB: fits any machine that runs this
+    with pytest.raises(ConfigError, match="--n"):
+        check_fits(10**15, 2, tmp_path)
 
 
 def test_resume_refuses_a_changed_study(reference, capsys):

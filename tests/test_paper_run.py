@@ -1,4 +1,5 @@
-"""The paper's default 40 s run: SPEC 6's reference steady-state errors, and float32."""
+"""The paper's default 40 s run: the reference steady-state errors of docs/model.md §6, and
+float32."""
 import jax
 import numpy as np
 import pytest

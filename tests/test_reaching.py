@@ -9,7 +9,7 @@ from scipy.integrate import quad
 
 from conftest import SEED
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
-from ftsmc_jax.config import build_scenario
+from ftsmc_jax.builders import build_scenario
 
 K = dict(k1=(50.0, 20.0), k2=(10.0, 20.0), k3=(10.0, 20.0), k4=(15.0, 50.0), k5=(15.0, 50.0))
 A1, B1, A2, B2 = 0.8, 1.2, 0.5, 5.0

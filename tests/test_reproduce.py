@@ -12,10 +12,11 @@ import re
 import numpy as np
 import pytest
 
-from experiments.paper_runs import estimate_quality, sign_reversals, step_response
-from ftsmc_jax.cli import main
+from ftsmc_experiments.cli import main
+from ftsmc_experiments.paper_runs import estimate_quality, sign_reversals, step_response
 from ftsmc_jax.closed_loop import Outputs
-from ftsmc_jax.config import build_metric_config, resolve_config
+from ftsmc_jax.builders import build_metric_config
+from ftsmc_jax.config import resolve_config
 from ftsmc_jax.many_runs import SIGNALS
 from ftsmc_jax.metrics import metrics_from_samples
 

@@ -1,5 +1,6 @@
 """The gain tuner: feasibility by construction, the budget, gradients against central
-differences, the command's files, and an interrupted run resumed to the identical history."""
+differences, the command's files, the same run from one Python call, and an interrupted run
+resumed to the identical history."""
 import csv
 import json
 
@@ -8,13 +9,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ftsmc_jax.cli import main
-from ftsmc_jax.config import build_setup, resolve_config
-from tuning.parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_FLOOR, Parametrization, RawGains,
-                                enforce_budget, feasible_gains, joint_bound)
+from ftsmc_experiments.cli import main
+from ftsmc_jax.builders import build_setup
+from ftsmc_jax.config import resolve_config
+from ftsmc_tuning.parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_FLOOR, Parametrization,
+                                      RawGains, enforce_budget, feasible_gains, joint_bound,
+                                      perturbed_gains)
+from ftsmc_tuning.study import TuneSpec, run_tune
 
 TUNE = ["tune", "--steps", "4", "--batch", "2", "--t-final", "0.03", "--val-every", "2",
         "--held-out", "1", "--baseline", "2"]
+# the same run as a spec (what the command builds from TUNE)
+TUNE_RUN = TuneSpec(steps=4, batch=2, t_final=0.03, val_every=2, held_out=1, baseline=2)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +67,24 @@ def test_parametrization_round_trip(paper_gains):
     for k in ("k1", "k5", "alpha1", "beta2"):
         np.testing.assert_allclose(np.asarray(getattr(g, k)), np.asarray(getattr(paper_gains, k)),
                                    rtol=1e-12)
+
+
+def test_random_search_candidates_stay_inside_the_margins(paper_gains):
+    for i in range(10):
+        eps = RawGains(**vars(_random_raw(jax.random.PRNGKey(100 + i), paper_gains, 4.0)))
+        g = perturbed_gains(paper_gains, eps)
+        for k in ("k1", "k2", "k3", "k4", "k5"):
+            assert np.all(np.asarray(getattr(g, k)) > 0)
+        for a in ("alpha1", "alpha2"):
+            assert ALPHA_MARGIN < float(getattr(g, a)) < 1 - ALPHA_MARGIN
+        for b in ("beta1", "beta2"):
+            assert float(getattr(g, b)) >= 1 + BETA_FLOOR
+    # no perturbation: the start itself
+    zero = RawGains(**vars(jax.tree_util.tree_map(jnp.zeros_like, paper_gains)))
+    g = perturbed_gains(paper_gains, zero)
+    for k in ("k1", "k5", "alpha1", "alpha2", "beta1", "beta2"):
+        np.testing.assert_allclose(np.asarray(getattr(g, k)), np.asarray(getattr(paper_gains, k)),
+                                   rtol=1e-14)
 
 
 def _history(path):
@@ -111,8 +135,24 @@ def test_gains_toml_is_a_usable_configuration(tuned):
 
 
 @pytest.mark.slow
+def test_one_python_call_runs_the_same_tuning_as_the_command(tuned, tmp_path):
+    lines = []
+    result = run_tune(TUNE_RUN, tmp_path / "py", log=lines.append)
+    out = tmp_path / "py"
+    assert result.out_dir == out and lines
+    for name in ("history.csv", "gains.toml"):
+        assert (out / name).read_text() == (tuned / name).read_text()
+    report = json.loads((out / "report.json").read_text())
+    cli_report = json.loads((tuned / "report.json").read_text())
+    assert {k: v for k, v in report.items() if k != "timing_s"} == \
+        {k: v for k, v in cli_report.items() if k != "timing_s"}
+    assert result.held_out_cost == report["held_out_cost"]
+    assert float(np.asarray(result.gains.k1)[0]) == report["gains"]["tuned"]["k1_1"]
+
+
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monkeypatch):
-    import tuning.tuner as tuner_module
+    import ftsmc_tuning.tuner as tuner_module
 
     out = tmp_path / "interrupted"
     real_save = tuner_module.Tuner.save
@@ -143,17 +183,57 @@ def test_bad_options(bad, where, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+def test_controller_without_fixed_time_gains_is_refused(tmp_path, capsys):
+    from ftsmc_jax import controllers
+
+    others = [n for n in controllers.names() if not controllers.lookup(n).has_fixed_time_gains]
+    for name in others:
+        assert main(["tune", "--out", str(tmp_path / "x"), "--set",
+                     f"controller.kind={name!r}"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "controller.kind" in err[0]
+        assert not (tmp_path / "x").exists()
+
+
+# the keys of a manifest written by the first version of ``ftsmc tune``
+FIRST_MANIFEST_KEYS = {
+    "baseline", "batch", "bound", "budget", "command", "config", "de0", "e0", "effort_weight",
+    "fixed_batch", "force", "force_amplitude", "held_out", "limit_weight", "lr", "no_budget",
+    "overrides", "patience", "plant_error", "seed", "steps", "t_final", "torque_limit",
+    "val_every", "variation_weight"}
+
+
+def test_manifest_keeps_the_keys_runs_were_resumed_with():
+    """A run written by the first version (its manifest: the parsed arguments less --out and
+    --resume, with the resolved configuration in place of --config) must still resume: the
+    spec's manifest holds the same keys, and the values the command line parsed, whether the
+    spec comes from the command line or from Python."""
+    import dataclasses
+
+    from ftsmc_experiments.cli import build_parser
+    from ftsmc_tuning.study import manifest, resolved_config
+
+    args = build_parser().parse_args([*TUNE, "--out", "unused", "--set",
+                                      "controller.k1=[40,20]"])
+    spec = dataclasses.replace(TUNE_RUN, overrides=("controller.k1=[40,20]",))
+    cfg = resolved_config(spec)
+    got = manifest(spec, cfg)
+    assert set(got) == FIRST_MANIFEST_KEYS
+    parsed = json.loads(json.dumps({k: getattr(args, k) for k in FIRST_MANIFEST_KEYS - {"config"}},
+                                   default=list))
+    assert got == {**parsed, "config": cfg}
+    assert cfg["controller"]["k1"] == [40.0, 20.0] and cfg["simulation"]["t_final"] == 0.03
+
+
 @pytest.mark.slow
 def test_tuner_gradient_matches_central_differences(tuned):
     """The tuner's own value_and_grad (the program ``ftsmc tune`` runs: parametrization,
     budget scaling, the surrogate loop with the torque penalty, the batch mean) against
     central differences along random directions, float64. Built from the same arguments as
     the ``tuned`` run, so its compiled program comes from the session's cache."""
-    from ftsmc_jax.cli import build_parser
-    from tuning.cli import build_tuner, resolved_config
+    from ftsmc_tuning.study import build_tuner, resolved_config
 
-    args = build_parser().parse_args([*TUNE, "--out", "unused"])
-    tuner, budget = build_tuner(args, resolved_config(args))
+    tuner, budget = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
     batch = tuner.train_batch(0)
     u0 = jax.tree_util.tree_map(lambda a: a + 0.1, tuner.param.raw(tuner.setup.system.gains))
     value, grad = tuner.value_and_grad(u0, batch)

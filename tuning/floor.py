@@ -3,7 +3,8 @@
 With ``|tau_j| <= tau_max`` the true two-link arm's joint accelerations are bounded, and so
 is how fast *any* controller can shrink the tracking error. The bound holds for every
 admissible torque and every arm configuration:
-``q'' = M0(q)^-1 (tau - J^T f - (1 + dC) C0 q' - (1 + dG) G0) / (1 + dM)`` (SPEC 2), so
+``q'' = M0(q)^-1 (tau - J^T f - (1 + dC) C0 q' - (1 + dG) G0) / (1 + dM)`` (docs/model.md
+§2), so
 
     |q_i''| <= sum_j P_ij (tau_max + |J^T f|_j + (1 + dC) |C0 q'|_j + (1 + dG) |G0|_j) / (1 + dM)
 
@@ -30,7 +31,8 @@ _MARGIN = 1.001
 
 
 def _inverse_mass_bounds(masses, lengths, com, inertias):
-    """``P_ij = max over q2 of |M0(q2)^-1|_ij`` (2 x 2) for the two-link arm of SPEC 1."""
+    """``P_ij = max over q2 of |M0(q2)^-1|_ij`` (2 x 2) for the two-link arm (docs/model.md
+    §1)."""
     m1, m2 = masses
     l1, _ = lengths
     lc1, lc2 = com

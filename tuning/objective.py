@@ -71,7 +71,7 @@ def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = Tr
         return c
 
     def cost(gains, scenarios):
-        system = setup.system.replace(gains=gains)
+        system = setup.system.with_gains(gains)
         metrics = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
         return jnp.mean(jax.vmap(per_scenario)(metrics))
 
@@ -84,7 +84,7 @@ def balanced_limit_weight(setup, gains, scenarios, balance: float = LIMIT_BALANC
     ``balance`` times the ISE (0 when the torque never exceeds the limit: no penalty needed)."""
     sur = surrogate_setup(setup)
     sim = make_simulator(sur.grid, sur.metric_config)
-    system = sur.system.replace(gains=gains)
+    system = sur.system.with_gains(gains)
     m = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
     ise = float(jnp.mean(jnp.sum(m.ise, -1)))
     excess = float(jnp.mean(jnp.sum(m.torque_excess, -1)))

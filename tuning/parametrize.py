@@ -7,6 +7,9 @@ budget, at every iterate.
 * ``alpha = m + (1 - 2 m) sigmoid(u)``: inside ``(m, 1 - m)``, margin ``m = ALPHA_MARGIN``;
 * ``beta = 1 + BETA_FLOOR + (beta0 - 1) softplus(u)``: above 1 by at least the floor.
 
+The random-search baseline draws its candidates with ``perturbed_gains`` under the same
+margins (its own map around the start, kept as it was so that its results do not change).
+
 Budget (``enforce_budget``): the per-joint bound ``T_i = T1_i + T2_i`` (paper (14) + (19), or
 the exact integrals T1* + T2*) scales as ``1 / c`` when all five gains of joint ``i`` scale by
 ``c`` (every term of both formulas is ``1/k``-homogeneous; the log term of (19) depends only on
@@ -53,6 +56,16 @@ def _logit(p):
     return jnp.log(p) - jnp.log1p(-p)
 
 
+def _alpha_in_margins(z):
+    """An exponent inside ``(m, 1 - m)``, ``m = ALPHA_MARGIN``, from any real ``z``."""
+    return ALPHA_MARGIN + (1 - 2 * ALPHA_MARGIN) * jax.nn.sigmoid(z)
+
+
+def _alpha_margin_fraction(alpha):
+    """Where ``alpha`` lies in ``(m, 1 - m)``, as a fraction in (0, 1)."""
+    return (alpha - ALPHA_MARGIN) / (1 - 2 * ALPHA_MARGIN)
+
+
 class Parametrization:
     """The map ``RawGains -> Gains`` around reference gains ``g0`` (the start)."""
 
@@ -62,10 +75,9 @@ class Parametrization:
     def gains(self, u: RawGains) -> Gains:
         g0, sp = self.g0, jax.nn.softplus
         ks = {k: K_FLOOR + getattr(g0, k) * sp(getattr(u, k)) for k in K_NAMES}
-        span = 1 - 2 * ALPHA_MARGIN
         return Gains(**ks,
-                     alpha1=ALPHA_MARGIN + span * jax.nn.sigmoid(u.alpha1),
-                     alpha2=ALPHA_MARGIN + span * jax.nn.sigmoid(u.alpha2),
+                     alpha1=_alpha_in_margins(u.alpha1),
+                     alpha2=_alpha_in_margins(u.alpha2),
                      beta1=1 + BETA_FLOOR + (g0.beta1 - 1) * sp(u.beta1),
                      beta2=1 + BETA_FLOOR + (g0.beta2 - 1) * sp(u.beta2))
 
@@ -73,12 +85,29 @@ class Parametrization:
         """The inverse: the parameters of gains ``g`` (which must be feasible)."""
         g0 = self.g0
         ks = {k: _inv_softplus((getattr(g, k) - K_FLOOR) / getattr(g0, k)) for k in K_NAMES}
-        span = 1 - 2 * ALPHA_MARGIN
         return RawGains(**ks,
-                        alpha1=_logit((g.alpha1 - ALPHA_MARGIN) / span),
-                        alpha2=_logit((g.alpha2 - ALPHA_MARGIN) / span),
+                        alpha1=_logit(_alpha_margin_fraction(g.alpha1)),
+                        alpha2=_logit(_alpha_margin_fraction(g.alpha2)),
                         beta1=_inv_softplus((g.beta1 - 1 - BETA_FLOOR) / (g0.beta1 - 1)),
                         beta2=_inv_softplus((g.beta2 - 1 - BETA_FLOOR) / (g0.beta2 - 1)))
+
+
+def perturbed_gains(g0: Gains, eps: RawGains) -> Gains:
+    """The random-search candidate ``eps`` (one standard normal per gain component) around
+    ``g0``: k and ``beta - 1`` scaled by ``exp(eps)`` (beta kept ``BETA_FLOOR`` above 1),
+    alpha moved by ``eps`` in the logit of its place inside the margins.
+
+    Not ``Parametrization.gains`` at shifted parameters: the log-normal scaling of k is a
+    different map from ``K_FLOOR + k0 softplus(u)``, and the logit here is written
+    ``log(p / (1 - p))``, which differs from ``_logit`` in the last bit for alpha = 0.8; both
+    are kept so that the baseline's candidates stay what they were."""
+    new = {k: getattr(g0, k) * jnp.exp(getattr(eps, k)) for k in K_NAMES}
+    for a in ("alpha1", "alpha2"):
+        p = _alpha_margin_fraction(getattr(g0, a))
+        new[a] = _alpha_in_margins(jnp.log(p / (1 - p)) + getattr(eps, a))
+    for b in ("beta1", "beta2"):
+        new[b] = 1 + jnp.maximum(BETA_FLOOR, (getattr(g0, b) - 1) * jnp.exp(getattr(eps, b)))
+    return g0.replace(**new)
 
 
 def joint_bound(g: Gains, kind: str = "paper"):

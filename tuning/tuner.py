@@ -23,11 +23,13 @@ from ftsmc_jax._output import write_npz_atomic
 
 from .objective import (CostWeights, balanced_limit_weight, make_cost, scenario_batch,
                         surrogate_setup)
-from .parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_NAMES, Parametrization, enforce_budget,
-                          feasible_gains, gain_columns, joint_bound)
+from .parametrize import (EXPONENTS, K_NAMES, Parametrization, RawGains, enforce_budget,
+                          feasible_gains, gain_columns, joint_bound, perturbed_gains)
 
 #: random-search candidates scored together in one vmapped call
 RANDOM_SEARCH_GROUP = 4
+# one random draw per gain component, in this order (the baseline's key stream)
+RAW_NAMES = K_NAMES + EXPONENTS
 # Scenario streams: disjoint seeds for training, validation and the held-out test.
 VALIDATION_SEED_OFFSET = 1_000_003
 TEST_SEED_OFFSET = 2_000_003
@@ -165,26 +167,17 @@ class Tuner:
 
     # ------------------------------------------------------------------ baseline
     def random_search(self, candidates: int, key_seed: int, log=None):
-        """Gradient-free baseline: ``candidates`` random gains around the start (k and
-        beta - 1 scaled by exp(N(0, 1)), alpha moved by N(0, 1) in logit, each kept inside
-        the same margins and made to meet the same budget), each scored on the next training
-        batch; returns (best score, best gains)."""
+        """Gradient-free baseline: ``candidates`` random gains around the start
+        (``parametrize.perturbed_gains``: inside the same margins), each made to meet the same
+        budget and scored on the next training batch; returns (best score, best gains)."""
         g0 = self.setup.system.gains
-        names = ("k1", "k2", "k3", "k4", "k5", "alpha1", "beta1", "alpha2", "beta2")
         key = jax.random.PRNGKey(key_seed)
-        span = 1 - 2 * ALPHA_MARGIN
         pool = []
         for _ in range(candidates):
-            key, *subs = jax.random.split(key, len(names) + 1)
-            eps = {n: jax.random.normal(k, jnp.shape(getattr(g0, n)), g0.k1.dtype)
-                   for n, k in zip(names, subs)}
-            new = {n: getattr(g0, n) * jnp.exp(eps[n]) for n in K_NAMES}
-            for a in ("alpha1", "alpha2"):
-                p = (getattr(g0, a) - ALPHA_MARGIN) / span
-                new[a] = ALPHA_MARGIN + span * jax.nn.sigmoid(jnp.log(p / (1 - p)) + eps[a])
-            for b in ("beta1", "beta2"):
-                new[b] = 1 + jnp.maximum(BETA_FLOOR, (getattr(g0, b) - 1) * jnp.exp(eps[b]))
-            g = g0.replace(**new)
+            key, *subs = jax.random.split(key, len(RAW_NAMES) + 1)
+            eps = RawGains(**{n: jax.random.normal(k, jnp.shape(getattr(g0, n)), g0.k1.dtype)
+                              for n, k in zip(RAW_NAMES, subs)})
+            g = perturbed_gains(g0, eps)
             if self.opts.budget is not None:
                 g = enforce_budget(g, self.opts.budget, self.opts.bound_kind)
             pool.append(g)

@@ -1,12 +1,17 @@
-"""Command line: ``ftsmc simulate``, ``bounds``, ``bench`` and the studies (``reproduce``,
-``montecarlo``, ``fixed-time``, ``tune``) (SPEC 7).
+"""The command line ``ftsmc``: ``simulate``, ``bounds``, and one module per study command
+(``reproduce``, ``montecarlo``, ``fixed-time``, ``tune``, ``bench``, ``throughput``).
 
-Bad input ends with exit status 2 and one line on stderr naming the key or file and the rule
-it broke; nothing is written to ``--out`` unless the whole run succeeded.
+The top layer: nothing imports it. It is the only place where argparse is used; each study
+command's module has ``add_arguments(parser)`` and ``run(args) -> int``, which turns the parsed
+arguments into the study's spec (:func:`spec_from_args`) and calls the study's function.
+
+Bad input ends with exit status 2 and one line on stderr naming the key, option or file and
+the rule it broke; nothing is written to ``--out`` unless the whole run succeeded.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import json
 import sys
@@ -19,78 +24,108 @@ class UsageError(Exception):
     """Bad command-line usage (one line)."""
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, status 2 (argparse would print the usage too)
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _add_config_options(p):
-    p.add_argument("--config", metavar="FILE", help="TOML configuration (default: the paper's)")
+def add_config_options(p):
+    """``--config FILE`` and repeatable ``--set KEY=VALUE`` (the spec fields ``config`` and
+    ``overrides``)."""
+    p.add_argument("--config", metavar="FILE", help="TOML base configuration (default: the "
+                   "paper's)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override one key, e.g. --set controller.k1=[40,20] (repeatable)")
 
 
+def spec_from_args(spec_type, args):
+    """The spec of parsed arguments: a spec's field names are the options' ``dest`` names
+    (lists become tuples: specs are frozen)."""
+    values = {}
+    for f in dataclasses.fields(spec_type):
+        value = getattr(args, f.name)
+        values[f.name] = tuple(value) if isinstance(value, list) else value
+    return spec_type(**values)
+
+
+def defaults(spec_type) -> dict:
+    """A spec's default values by field name (what the options default to)."""
+    return {f.name: f.default for f in dataclasses.fields(spec_type)
+            if f.default is not dataclasses.MISSING}
+
+
+# name, module (relative to this package), help
 STUDY_COMMANDS = (
-    ("reproduce", "experiments.reproduce", "reproduce the paper's Section 5: figures 2-9, "
-     "Table 1 and a report comparing them with the paper"),
-    ("montecarlo", "experiments.montecarlo", "robustness study over random scenarios: "
-     "distributions, tail quantiles, failure rate (chunked, resumable)"),
-    ("fixed-time", "experiments.fixed_time", "empirical check of the fixed-time claim: "
-     "settling and reaching times against |e0| and the bounds"),
-    ("tune", "tuning.cli", "tune the FTSMC gains by gradient descent through the simulation "
+    ("reproduce", ".reproduce", "reproduce the paper's Section 5: figures 2-9, Table 1 and a "
+     "report comparing them with the paper"),
+    ("montecarlo", ".montecarlo", "robustness study over random scenarios: distributions, "
+     "tail quantiles, failure rate (chunked, resumable)"),
+    ("fixed-time", ".fixed_time", "empirical check of the fixed-time claim: settling and "
+     "reaching times against |e0| and the bounds"),
+    ("tune", ".tune", "tune the FTSMC gains by gradient descent through the simulation "
      "(feasible at every iterate; resumable)"),
+    ("bench", ".bench", "benchmark throughput, gradients, memory and baselines"),
+    ("throughput", ".throughput", "forward throughput of the default loop "
+     "(trajectory-steps per second)"),
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="ftsmc", description="Fixed-time sliding-mode control with an "
-                     "adaptive RBF network (Ma et al., Processes 2026): simulation in JAX.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="ftsmc", description="Fixed-time sliding-mode control with an "
+                    "adaptive RBF network (Ma et al., Processes 2026): simulation in JAX.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("simulate", help="simulate one trajectory; write results and figures")
-    _add_config_options(p)
+    add_config_options(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.set_defaults(func=cmd_simulate)
 
-    sub.add_parser("bench", help="benchmark throughput, gradients, memory and baselines "
-                   "(see ftsmc bench --help)", add_help=False)
-
-    # The studies live in their own modules, each with add_arguments(parser) and run(args).
     for name, module, help_text in STUDY_COMMANDS:
-        study = importlib.import_module(module)
+        command = importlib.import_module(module, __name__)
         p = sub.add_parser(name, help=help_text)
-        study.add_arguments(p)
-        p.set_defaults(func=study.run)
+        command.add_arguments(p)
+        p.set_defaults(func=command.run)
 
-    p = sub.add_parser("bounds", help="print the fixed-time bounds of SPEC 5")
-    _add_config_options(p)
+    p = sub.add_parser("config", help="print the resolved configuration as TOML (a file to "
+                       "start from), or the README's table of every key")
+    add_config_options(p)
+    p.add_argument("--table", action="store_true",
+                   help="print the configuration table of the README (from the schema)")
+    p.set_defaults(func=cmd_config)
+
+    p = sub.add_parser("bounds", help="print the fixed-time bounds (paper (14), (19) and "
+                       "the exact integrals)")
+    add_config_options(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bounds)
     return parser
 
 
-def _setup_jax():
-    import jax
-
-    # The command line chooses precision per run, so float64 must be available; the config's
-    # precision then decides the dtype of every array.
-    jax.config.update("jax_enable_x64", True)
-
-
 def _resolve(args):
-    from .config import resolve_config
+    from ftsmc_jax.study import ConfigSource
 
-    return resolve_config(args.config, args.overrides)
+    return ConfigSource(args.config, tuple(args.overrides)).resolve()
+
+
+def cmd_config(args) -> int:
+    from ftsmc_jax.config import to_toml
+    from ftsmc_jax.schema import readme_table
+
+    cfg = _resolve(args)            # bad keys fail here, even with --table
+    print(readme_table() if args.table else to_toml(cfg), end="\n")
+    return 0
 
 
 def cmd_bounds(args) -> int:
-    from .bounds import bounds_report
-    from .config import build_gains
+    from ftsmc_jax.study import enable_precision
 
     cfg = _resolve(args)
-    _setup_jax()
+    enable_precision()
     import jax.numpy as jnp
+
+    from ftsmc_jax.bounds import bounds_report
+    from ftsmc_jax.builders import build_gains
 
     report = bounds_report(build_gains(cfg, jnp.float64), cfg["bounds"]["theta"])
     if args.json:
@@ -111,23 +146,28 @@ def cmd_bounds(args) -> int:
 
 
 def cmd_simulate(args) -> int:
+    from ftsmc_jax.study import enable_precision
+
     cfg = _resolve(args)
-    _setup_jax()
+    enable_precision()
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from ._output import staged_output, write_json
-    from .bounds import bounds_report
-    from .config import build_gains, build_setup, to_toml
-    from .metrics import METRIC_NAMES
-    from .rollout import make_simulator
+    from ftsmc_jax._output import staged_output, write_json
+    from ftsmc_jax.bounds import bounds_report
+    from ftsmc_jax.closed_loop import Outputs
+    from ftsmc_jax.builders import build_gains, build_setup
+    from ftsmc_jax.config import to_toml
+    from ftsmc_jax.metrics import METRIC_NAMES
+    from ftsmc_jax.rollout import make_simulator
 
     setup = build_setup(cfg)
     grid = setup.grid
     print(f"ftsmc simulate: {cfg['controller']['kind']}, {grid.t_final:g} s, "
           f"{grid.n_steps:,} steps ({len(grid.graded_h):,} graded), "
           f"{cfg['simulation']['precision']}", file=sys.stderr)
+
     def progress(cell):
         if sys.stderr.isatty():
             print(f"\r  simulating: {100 * int(cell) / grid.n_cells:5.1f} % "
@@ -143,8 +183,10 @@ def cmd_simulate(args) -> int:
 
     outputs = result.trajectory.outputs
     traj = {"t": np.asarray(result.trajectory.t)}
-    for name in ("q", "dq", "q_ref", "tau", "S", "disturbance", "disturbance_estimate"):
-        traj[name] = np.asarray(getattr(outputs, name))
+    # every signal but the tracking errors (e = q - q_ref): the file's contract
+    for f in dataclasses.fields(Outputs):
+        if f.name not in ("e", "de"):
+            traj[f.name] = np.asarray(getattr(outputs, f.name))
     m = result.metrics
     metrics = {name: np.asarray(getattr(m, name)).tolist() for name in METRIC_NAMES}
     summary = {"controller": cfg["controller"]["kind"], "t_final": grid.t_final,
@@ -158,7 +200,7 @@ def cmd_simulate(args) -> int:
         write_json(stage / "metrics.json", summary)
         (stage / "config.toml").write_text(to_toml(cfg))
         if not args.no_plots:
-            from .plots import simulation_figures
+            from ftsmc_jax.plots import simulation_figures
 
             simulation_figures(traj, stage, title=f"{cfg['controller']['kind']} "
                                f"(Ma et al. 2026, paper setup unless overridden)")
@@ -169,15 +211,11 @@ def cmd_simulate(args) -> int:
 
 
 def main(argv=None) -> int:
-    from .config import ConfigError
+    from ftsmc_jax.config import ConfigError
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["bench"]:   # its own option parser lives beside the experiments
-        from experiments.bench import main as bench_main
-
-        return bench_main(argv[1:])
-    parser = build_parser()
     try:
+        parser = build_parser()
         args = parser.parse_args(argv)
         return args.func(args)
     except (UsageError, ConfigError, NotADirectoryError, TimeoutError) as exc:
@@ -187,7 +225,3 @@ def main(argv=None) -> int:
         print("ftsmc: interrupted; no partial results written (montecarlo and tune keep "
               "their finished chunks or steps: add --resume to continue)", file=sys.stderr)
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,7 +1,7 @@
-"""Classical RK4 on pytrees, and the graded time grid that tames the loop's stiff start.
+"""The graded time grid that tames the loop's stiff start.
 
 The paper's loop starts with ``S1(0) = 14.1``, so ``k5 |S|^5 ~ 8e6`` and its local stiffness
-``5 k5 |S|^4`` is ~3e6 s^-1: any fixed step that is practical later is unstable at t = 0 (SPEC 6).
+``5 k5 |S|^4`` is ~3e6 s^-1: any fixed step that is practical later is unstable at t = 0 (docs/model.md §6).
 Under the reaching law the stiffness decays like ``1/t``, so a step that grows geometrically
 from ``dt_first`` (``h_k = dt_first * growth^k``, i.e. ``h(t) = dt_first + (growth - 1) t``)
 keeps ``stiffness * h`` nearly constant until it reaches ``dt``; after that the grid is uniform.
@@ -10,26 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import numpy as np
-
-
-def rk4_step(fun, t, y, h):
-    """One classical Runge-Kutta step of ``y' = fun(t, y)[0]``.
-
-    ``fun`` returns ``(dy, aux)``; the aux of the first stage (the signals at ``(t, y)``) is
-    returned with the new state, so outputs cost no extra evaluation.
-    """
-    def axpy(a, dy, base):
-        return jax.tree_util.tree_map(lambda b, d: b + a * d, base, dy)
-
-    k1, aux = fun(t, y)
-    k2, _ = fun(t + 0.5 * h, axpy(0.5 * h, k1, y))
-    k3, _ = fun(t + 0.5 * h, axpy(0.5 * h, k2, y))
-    k4, _ = fun(t + h, axpy(h, k3, y))
-    y1 = jax.tree_util.tree_map(
-        lambda b, a1, a2, a3, a4: b + (h / 6) * (a1 + 2 * a2 + 2 * a3 + a4), y, k1, k2, k3, k4)
-    return y1, aux
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -1,0 +1,32 @@
+"""``ftsmc bench``: throughput, gradient cost, memory and baselines
+(``ftsmc_experiments.bench``: the options are the fields of ``BenchSpec``, plus ``--json``)."""
+from __future__ import annotations
+
+import json
+import sys
+
+from ..bench import PRECISIONS, BenchSpec, run_bench
+from . import defaults, spec_from_args
+
+D = defaults(BenchSpec)
+
+
+def add_arguments(p):
+    p.add_argument("--batch", type=int, action="append", help="batch size (repeatable)")
+    p.add_argument("--steps", type=int, default=D["steps"],
+                   help=f"uniform steps after the graded start (default {D['steps']})")
+    p.add_argument("--precision", choices=PRECISIONS, action="append")
+    p.add_argument("--repeats", type=int, default=D["repeats"])
+    p.add_argument("--quick", action="store_true", help="batches 1, 64, 1024; 100 steps")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args) -> int:
+    log = (lambda msg: print(msg, file=sys.stderr)) if args.json else print
+    report = run_bench(spec_from_args(BenchSpec, args), log=log)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        for k, v in report["ratios"].items():
+            print(f"{k}: {v if isinstance(v, str) else f'{v:.3g}'}")
+    return 0

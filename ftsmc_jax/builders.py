@@ -1,0 +1,97 @@
+"""From a resolved configuration (``ftsmc_jax.config``) to the parameter pytrees of a run:
+the shared :class:`~ftsmc_jax.closed_loop.System`, one trajectory's
+:class:`~ftsmc_jax.closed_loop.Scenario`, the time grid and the metric definitions."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from .arm import Arm
+from .closed_loop import Scenario, System
+from .controllers import gains_from_config, lookup
+from .forces import sample_force, trajectory_key
+from .grid import TimeGrid, time_grid
+from .metrics import MetricConfig
+from .plant import PlantErrors
+from .reference import Reference
+from .surface import Gains
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """What a resolved configuration turns into."""
+
+    config: dict
+    system: System
+    scenario: Scenario
+    grid: TimeGrid
+    metric_config: MetricConfig
+    dtype: object
+    theta: float
+
+
+def dtype_of(cfg) -> object:
+    return jnp.float64 if cfg["simulation"]["precision"] == "float64" else jnp.float32
+
+
+def build_grid(cfg) -> TimeGrid:
+    s = cfg["simulation"]
+    return time_grid(s["t_final"], s["dt"], s["dt_first"], s["growth"], s["save_every"])
+
+
+def build_gains(cfg, dtype) -> Gains:
+    """The fixed-time gains of ``[controller]`` (whatever law is in use: the bounds of (14),
+    (19) and (27) are about them)."""
+    return gains_from_config(cfg, dtype)
+
+
+def build_system(cfg, dtype=None) -> System:
+    dtype = dtype or dtype_of(cfg)
+    a = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    arm, ref, c = (cfg[s] for s in ("arm", "reference", "controller"))
+    n = len(arm["masses"])
+    dynamics = arm["dynamics"]
+    if dynamics == "auto":
+        dynamics = "closed-form" if n == 2 else "autodiff"
+    step = ref["kind"] == "step"
+    return System(
+        arm=Arm(masses=a(arm["masses"]), lengths=a(arm["lengths"]), com=a(arm["com"]),
+                inertias=a(arm["inertias"]), gravity=a(arm["gravity"])),
+        reference=Reference(amplitude=a(ref["amplitude"]), frequency=a(ref["frequency"]),
+                            phase=a(ref["phase"]), offset=a(ref["offset"]),
+                            step_time=a(ref["step_time"] if step else 0.0),
+                            step_size=a(ref["step_size"] if step else [0.0] * n)),
+        controller=lookup(c["kind"]).build(cfg, dtype),
+        torque_limit=a(c["torque_limit"]),
+        dynamics=dynamics, torque_limited=c["torque_limit"] > 0)
+
+
+def build_force(cfg, index, dtype):
+    d = cfg["disturbance"]
+    return sample_force(d["kind"], trajectory_key(d["seed"], index), amplitude=d["amplitude"],
+                        t_final=cfg["simulation"]["t_final"], components=d["components"],
+                        frequency_band=tuple(d["frequency_band"]), steps=d["steps"],
+                        dtype=dtype)
+
+
+def build_scenario(cfg, dtype=None, index=0) -> Scenario:
+    dtype = dtype or dtype_of(cfg)
+    p = cfg["plant"]
+    return Scenario(q0=jnp.asarray(cfg["initial"]["q"], dtype),
+                    dq0=jnp.asarray(cfg["initial"]["dq"], dtype),
+                    errors=PlantErrors(mass=jnp.asarray(p["mass_error"], dtype),
+                                       coriolis=jnp.asarray(p["coriolis_error"], dtype),
+                                       gravity=jnp.asarray(p["gravity_error"], dtype)),
+                    force=build_force(cfg, index, dtype))
+
+
+def build_metric_config(cfg) -> MetricConfig:
+    return MetricConfig(**cfg["metrics"])
+
+
+def build_setup(cfg) -> Setup:
+    dtype = dtype_of(cfg)
+    return Setup(config=cfg, system=build_system(cfg, dtype), scenario=build_scenario(cfg, dtype),
+                 grid=build_grid(cfg), metric_config=build_metric_config(cfg), dtype=dtype,
+                 theta=cfg["bounds"]["theta"])

@@ -1,0 +1,177 @@
+"""The configuration schema: every section and key, with its default (the paper's setup,
+docs/model.md §7), type, rule, unit and help, in one table.
+
+The resolver's defaults, the validator, the TOML writer's order and the README's
+configuration table (:func:`readme_table`) are all read from ``SECTIONS``. Each registered
+controller brings its own sections (``ftsmc_jax.controllers``); they follow ``[controller]``.
+"""
+from __future__ import annotations
+
+import math
+
+from .config_keys import (ABOVE_ONE, CHOICE, DERIVED, INTEGER, LIST, MODEL_ERROR, NONNEGATIVE,
+                          PER_JOINT, POSITIVE, UNIT_INTERVAL, ConfigError, Key, Section)
+from .controllers import controller_sections, names
+from .forces import FAMILIES
+
+
+def _check_frequency_band(cfg):
+    flo, fhi = cfg["disturbance"]["frequency_band"]
+    if not 0 < flo < fhi:
+        raise ConfigError(f"disturbance.frequency_band: must be [lo, hi] Hz with 0 < lo < hi "
+                          f"(got {[flo, fhi]!r})")
+
+
+def _check_dynamics(cfg):
+    n = len(cfg["arm"]["masses"])
+    if cfg["arm"]["dynamics"] == "closed-form" and n != 2:
+        raise ConfigError(f"arm.dynamics: closed-form needs 2 links (got {n}); use autodiff")
+
+
+def _check_steps(cfg):
+    sim = cfg["simulation"]
+    if sim["t_final"] < sim["dt"]:
+        raise ConfigError(f"simulation.t_final: must be >= simulation.dt "
+                          f"(got {sim['t_final']} < {sim['dt']})")
+    if sim["dt_first"] > sim["dt"]:
+        raise ConfigError(f"simulation.dt_first: must be <= simulation.dt "
+                          f"(got {sim['dt_first']} > {sim['dt']})")
+
+
+#: signals sampled per joint in a saved trajectory, and the copies of them a run holds at
+#: once (the scan's output, the concatenated samples, the host copy)
+SAMPLED_SIGNALS, SAMPLE_COPIES = 9, 3
+
+
+def memory_bytes() -> int:
+    """Physical memory of this machine (bytes)."""
+    import os
+
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _check_sample_size(cfg):
+    """A saved trajectory must fit in memory: refuse it before any work starts."""
+    sim = cfg["simulation"]
+    samples = math.floor(sim["t_final"] / sim["save_every"]) + 1
+    width = 8 if sim["precision"] == "float64" else 4
+    size = samples * SAMPLED_SIGNALS * len(cfg["arm"]["masses"]) * width * SAMPLE_COPIES
+    if size > memory_bytes():
+        raise ConfigError(
+            f"simulation.t_final: {sim['t_final']:g} s sampled every {sim['save_every']:g} s "
+            f"is {samples:.3g} samples, {_bytes(size)} in memory, more than this machine's "
+            f"{_bytes(memory_bytes())}; shorten simulation.t_final or raise "
+            "simulation.save_every")
+
+
+def _bytes(size: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if size < 1024 or unit == "PiB":
+            return f"{size:.3g} {unit}"
+        size /= 1024
+
+
+def _check_grid(cfg):
+    from .grid import time_grid
+
+    s = cfg["simulation"]
+    try:
+        time_grid(s["t_final"], s["dt"], s["dt_first"], s["growth"], s["save_every"])
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+
+
+ARM = Section("arm", (
+    Key("masses", [2.0, 0.85], PER_JOINT, POSITIVE, unit="kg",
+        help="one per link; their number is the number of joints"),
+    Key("lengths", [0.35, 0.31], PER_JOINT, POSITIVE, unit="m"),
+    Key("com", DERIVED, PER_JOINT, POSITIVE, unit="m", help="centre-of-mass distances",
+        derive=lambda arm: [0.5 * float(v) for v in arm["lengths"]], derived_text="lengths/2"),
+    Key("inertias", DERIVED, PER_JOINT, POSITIVE, unit="kg m²",
+        derive=lambda arm: [0.25 * float(m) * float(v) ** 2
+                            for m, v in zip(arm["masses"], arm["lengths"])],
+        derived_text="m l²/4"),
+    Key("gravity", 9.81, rule=POSITIVE, unit="m/s²"),
+    Key("dynamics", "auto", CHOICE, choices=("auto", "closed-form", "autodiff"),
+        help="auto: closed form for two links, autodiff otherwise"),
+), help="the nominal arm (the controller's model)", checks=(_check_dynamics,))
+
+PLANT = Section("plant", tuple(
+    Key(name, 0.2, rule=MODEL_ERROR) for name in ("mass_error", "coriolis_error",
+                                                   "gravity_error")),
+    help="true term = (1 + error) x nominal")
+
+REFERENCE = Section("reference", (
+    Key("kind", "paper", CHOICE, choices=("paper", "sinusoid", "step")),
+    Key("amplitude", [0.14, 0.14], PER_JOINT, NONNEGATIVE, unit="rad"),
+    Key("frequency", [0.5, 0.5], PER_JOINT, POSITIVE, unit="rad/s"),
+    Key("phase", [0.0, math.pi / 2], PER_JOINT, unit="rad"),
+    Key("offset", [0.0, 0.0], PER_JOINT, unit="rad"),
+    Key("step_time", 20.0, rule=NONNEGATIVE, unit="s", help="used by `step`"),
+    Key("step_size", [0.05, 0.05], PER_JOINT, unit="rad", help="used by `step`"),
+), help="the desired trajectory")
+
+DISTURBANCE = Section("disturbance", (
+    Key("kind", "paper", CHOICE, choices=FAMILIES),
+    Key("amplitude", 0.5, rule=NONNEGATIVE, unit="N"),
+    Key("seed", 0, INTEGER, minimum=0),
+    Key("components", 8, INTEGER, minimum=1, help="of `multisine`"),
+    Key("frequency_band", [0.1, 5.0], LIST, unit="Hz", help="of `multisine`"),
+    Key("steps", 3, INTEGER, minimum=1, help="of `steps`"),
+), help="the external force on the end effector", checks=(_check_frequency_band,))
+
+CONTROLLER = Section("controller", (
+    Key("kind", names()[0], CHOICE, choices=names()),
+    *(Key(k, v, PER_JOINT, POSITIVE) for k, v in (
+        ("k1", [50.0, 20.0]), ("k2", [10.0, 20.0]), ("k3", [10.0, 20.0]), ("k4", [15.0, 50.0]),
+        ("k5", [15.0, 50.0]))),
+    Key("alpha1", 0.8, rule=UNIT_INTERVAL),
+    Key("beta1", 1.2, rule=ABOVE_ONE),
+    Key("alpha2", 0.5, rule=UNIT_INTERVAL),
+    Key("beta2", 5.0, rule=ABOVE_ONE),
+    Key("torque_limit", 0.0, rule=NONNEGATIVE, unit="N m", help="0 = none"),
+), help="which law, the fixed-time gains of (8)-(9) and the actuator limit")
+
+SIMULATION = Section("simulation", (
+    Key("t_final", 40.0, rule=POSITIVE, unit="s"),
+    Key("dt", 5e-5, rule=POSITIVE, unit="s"),
+    Key("dt_first", 1e-12, rule=POSITIVE, unit="s", help="first step of the graded start"),
+    Key("growth", 1.02, rule=ABOVE_ONE, help="ratio of successive graded steps"),
+    Key("save_every", 1e-3, rule=POSITIVE, unit="s"),
+    Key("precision", "float64", CHOICE, choices=("float64", "float32")),
+), help="the time grid", checks=(_check_steps, _check_grid, _check_sample_size))
+
+INITIAL = Section("initial", (
+    Key("q", [0.2, 0.2], PER_JOINT, unit="rad"),
+    Key("dq", [0.0, 0.0], PER_JOINT, unit="rad/s"),
+), help="the initial state")
+
+METRICS = Section("metrics", (
+    Key("rise_fraction", 0.1, rule=POSITIVE),
+    Key("settle_fraction", 0.02, rule=POSITIVE),
+    Key("convergence_band", 1e-3, rule=POSITIVE, unit="rad"),
+    Key("reaching_band", 1e-5, rule=POSITIVE),
+    Key("steady_window", 10.0, rule=POSITIVE, unit="s"),
+), help="metric definitions (README, Metrics)")
+
+BOUNDS = Section("bounds", (
+    Key("theta", 0.5478, rule=UNIT_INTERVAL, help="the paper's T3 = 0.953 s implies it"),
+), help="theta of the network bound (27)")
+
+SECTIONS: dict[str, Section] = {s.name: s for s in (
+    ARM, PLANT, REFERENCE, DISTURBANCE, CONTROLLER, *controller_sections(), SIMULATION,
+    INITIAL, METRICS, BOUNDS)}
+
+
+def defaults() -> dict[str, dict]:
+    """Every section's defaults (``DERIVED`` where a key is computed from others)."""
+    return {name: s.defaults() for name, s in SECTIONS.items()}
+
+
+def readme_table() -> str:
+    """The README's configuration table, generated from the schema."""
+    lines = ["| section | keys (defaults = the paper's setup, docs/model.md §7) |", "|---|---|"]
+    for s in SECTIONS.values():
+        keys = ", ".join(k.describe() for k in s.keys)
+        lines.append(f"| `[{s.name}]` | {s.help[0].upper() + s.help[1:]}: {keys} |")
+    return "\n".join(lines)

@@ -1,0 +1,76 @@
+"""The configuration schema: one table behind the defaults, the validator, the TOML writer
+and the README's configuration table."""
+import copy
+import re
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from ftsmc_jax import controllers
+from ftsmc_jax.config import ConfigError, resolve_config, to_toml, validate
+from ftsmc_jax.schema import SECTIONS, memory_bytes, readme_table
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_the_readme_table_is_the_schema():
+    text = README.read_text()
+    match = re.search(r"<!-- configuration table:[^\n]*-->\n(.*?)\n<!-- end of the configuration "
+                      r"table -->", text, re.S)
+    assert match, "README.md has lost its configuration table markers"
+    assert match.group(1) == readme_table(), ("README.md's configuration table differs from "
+                                              "ftsmc_jax/schema.py: paste `ftsmc config "
+                                              "--table` into it")
+
+
+def test_every_key_of_the_schema_is_in_the_table_and_the_file():
+    table = readme_table()
+    cfg = resolve_config()
+    written = tomllib.loads(to_toml(cfg))
+    assert written == cfg
+    for name, section in SECTIONS.items():
+        assert f"`[{name}]`" in table
+        for key in section.keys:
+            assert f"`{key.name}`" in table
+            assert key.name in written[name]
+
+
+def test_every_controller_is_a_choice_and_brings_its_sections():
+    assert SECTIONS["controller"].key("kind").choices == controllers.names()
+    for name in controllers.names():
+        for section in controllers.lookup(name).sections:
+            assert SECTIONS[section.name] is section
+        cfg = resolve_config(values={"controller.kind": name})
+        assert cfg["controller"]["kind"] == name
+
+
+def test_validation_changes_nothing_and_resolving_copies():
+    base = {"controller": {"k1": 30}}
+    base_copy = copy.deepcopy(base)
+    cfg = resolve_config(base=base)
+    assert base == base_copy                       # the caller's dict is untouched
+    assert cfg["controller"]["k1"] == [30.0, 30.0]  # a scalar applies to every joint
+    frozen = copy.deepcopy(cfg)
+    validate(cfg)
+    assert cfg == frozen
+
+
+def test_typed_values_apply_last_and_are_checked():
+    cfg = resolve_config(overrides=["simulation.t_final=3.0"], values={"simulation.t_final": 0.5})
+    assert cfg["simulation"]["t_final"] == 0.5
+    with pytest.raises(ConfigError, match="controller.torque_limit"):
+        resolve_config(values={"controller.torque_limit": -1.0})
+
+
+def test_a_trajectory_that_cannot_fit_in_memory_is_refused_before_any_work():
+    # 1e9 s sampled every 1 ms: 1e12 samples of 9 signals x 2 joints, far beyond any memory
+    with pytest.raises(ConfigError) as info:
+        resolve_config(overrides=["simulation.t_final=1e9"])
+    message = str(info.value)
+    assert message.startswith("simulation.t_final:") and "\n" not in message
+    assert "TiB" in message or "PiB" in message
+    # the largest horizon that fits passes (and its size is what the check says)
+    fits = memory_bytes() / (9 * 2 * 8 * 3) * 1e-3 * 0.9
+    resolve_config(overrides=[f"simulation.t_final={round(fits)}.0",
+                              "simulation.dt=0.001", "simulation.dt_first=0.001"])
