@@ -16,6 +16,7 @@ from .base import Command, Controller, Measurement
 from .ftsmc import (FTSMC, FTSMCRBF, RBF_SECTION, RBFState, build_ftsmc, build_ftsmc_rbf,
                     fixed_time_torque, gains_from_config)
 from .ntsmc import NTSMC, NTSMC_SECTION, build_ntsmc
+from .smc import SMC_SECTION, BoundaryLayerSMC, build_smc
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +49,8 @@ REGISTRY: dict[str, Entry] = {e.name: e for e in (
     Entry(FTSMC, build_ftsmc, (), "the fixed-time SMC (8)-(11) without the network"),
     Entry(NTSMC, build_ntsmc, (NTSMC_SECTION,),
           "the comparison [15]: nonsingular terminal SMC with a boundary layer"),
+    Entry(BoundaryLayerSMC, build_smc, (SMC_SECTION,),
+          "conventional linear-surface SMC with a boundary layer (Slotine and Li 1991)"),
 )}
 
 
