@@ -125,7 +125,8 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
     from ftsmc_jax.bounds import bounds_report, exact_reaching_time
     from ftsmc_jax.builders import build_gains, build_scenario, build_setup
     from ftsmc_jax.reference import reference
-    from ftsmc_jax.rollout import batch_simulator, stack_scenarios
+    from ftsmc_jax.rollout import stack_scenarios
+    from ftsmc_jax.simulator import simulator
     from ftsmc_jax.surface import sliding_surface
 
     cfg0 = spec.resolve()
@@ -159,7 +160,7 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
                     s = s.replace(errors=jax.tree_util.tree_map(jnp.zeros_like, s.errors),
                                   force=jax.tree_util.tree_map(jnp.zeros_like, s.force))
                 scenarios.append(s)
-        metrics = batch_simulator(setup.grid, setup.metric_config)(
+        metrics = jax.jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(
             setup.system, stack_scenarios(scenarios)).metrics
         reach = np.asarray(metrics.reaching_time).reshape(2, spec.n, n_j)
         settle = np.asarray(metrics.convergence_time).reshape(2, spec.n, n_j)

@@ -18,7 +18,7 @@ import numpy as np
 
 from .builders import Setup, build_setup
 from .closed_loop import Outputs
-from .rollout import make_simulator
+from .simulator import simulator
 
 #: the signals of a saved trajectory: every field of ``Outputs``
 SIGNALS = tuple(f.name for f in dataclasses.fields(Outputs))
@@ -58,8 +58,7 @@ def _run_group(members, save, on_progress):
     system = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[s.system for s in setups])
     scenario = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[s.scenario for s in setups])
     first = setups[0]
-    sim = make_simulator(first.grid, first.metric_config, save=save,
-                         progress=on_progress, progress_updates=20)
+    sim = simulator(first, save=save, progress=on_progress, progress_updates=20)
     result = jax.block_until_ready(jax.jit(jax.vmap(sim))(system, scenario))
     out = []
     for b, (name, setup) in enumerate(members):

@@ -134,6 +134,80 @@ def metrics_update(cfg: MetricConfig, steady_start, acc: MetricAccumulator, t, h
     )
 
 
+def _crossing(t0, t1, a0, a1, level):
+    """Where the linear interpolant of ``a`` from ``(t0, a0)`` to ``(t1, a1)`` meets ``level``
+    (clamped to the interval)."""
+    span = a1 - a0
+    frac = jnp.where(span != 0, (level - a0) / jnp.where(span != 0, span, 1.0), 1.0)
+    return t0 + (t1 - t0) * jnp.clip(frac, 0.0, 1.0)
+
+
+# 4-point Gauss-Legendre on [0, 1]: exact for the square of a cubic (degree 6)
+_GL_NODES = (0.5 - 0.4305681557970263, 0.5 - 0.1699905217924281,
+             0.5 + 0.1699905217924281, 0.5 + 0.4305681557970263)
+_GL_WEIGHTS = (0.1739274225687269, 0.3260725774312731, 0.3260725774312731,
+               0.1739274225687269)
+
+
+def _hermite_square_integral(h, e0, de0, e1, de1):
+    """``int_0^h e(t)^2 dt`` for the cubic Hermite interpolant of ``e`` from its values and
+    rates at both ends (order 4, where the trapezoidal rule is order 2)."""
+    total = 0.0
+    for x, w in zip(_GL_NODES, _GL_WEIGHTS):
+        e = ((2 * x**3 - 3 * x**2 + 1) * e0 + (x**3 - 2 * x**2 + x) * h * de0
+             + (-2 * x**3 + 3 * x**2) * e1 + (x**3 - x**2) * h * de1)
+        total = total + w * e**2
+    return h * total
+
+
+def metrics_update_interval(cfg: MetricConfig, steady_start, acc: MetricAccumulator, t0, t1,
+                            out0, out1, state) -> MetricAccumulator:
+    """Fold the interval ``[t0, t1]`` of a variable step, with the signals ``out0`` at its
+    start and ``out1`` at its end, into the accumulator: the ISE from the cubic Hermite
+    interpolant of ``e`` (values and rates at both ends), the other integrals by the
+    trapezoidal rule, event times where the linear interpolant of ``|e|`` (``|S|``) crosses
+    its band."""
+    h = t1 - t0
+    e0, e1 = jnp.abs(out0.e), jnp.abs(out1.e)
+    tau0, tau1 = jnp.abs(out0.tau), jnp.abs(out1.tau)
+    trap = lambda a, b: 0.5 * h * (a + b)  # noqa: E731
+    # the part of the interval inside the steady-state window
+    window = jnp.clip((t1 - steady_start) / jnp.where(h > 0, h, 1.0), 0.0, 1.0)
+    settle_band = cfg.settle_fraction * jnp.maximum(acc.e0, cfg.convergence_band)
+    rise_level = cfg.rise_fraction * acc.e0
+
+    def last_exit(previous, band):
+        # still outside at t1: t1; left the band inside the interval: the crossing
+        return jnp.where(e1 > band, t1,
+                         jnp.where(e0 > band, _crossing(t0, t1, e0, e1, band), previous))
+
+    def first_entry(previous, a0, a1, level):
+        entered = jnp.where(a0 <= level, t0, _crossing(t0, t1, a0, a1, level))
+        return jnp.where(jnp.isinf(previous) & ((a0 <= level) | (a1 <= level)), entered,
+                         previous)
+
+    excess = (acc.torque_excess if cfg.torque_ceiling == float("inf") else
+              acc.torque_excess + trap(jnp.maximum(tau0 - cfg.torque_ceiling, 0.0) ** 2,
+                                       jnp.maximum(tau1 - cfg.torque_ceiling, 0.0) ** 2))
+    return MetricAccumulator(
+        e0=acc.e0,
+        ise=acc.ise + _hermite_square_integral(h, out0.e, out0.de, out1.e, out1.de),
+        iae=acc.iae + trap(e0, e1),
+        effort=acc.effort + trap(out0.tau**2, out1.tau**2),
+        torque_excess=excess,
+        steady_abs=acc.steady_abs + window * trap(e0, e1),
+        peak_torque=jnp.maximum(acc.peak_torque, jnp.maximum(tau0, tau1)),
+        torque_variation=acc.torque_variation + jnp.abs(out1.tau - out0.tau),
+        previous_torque=out1.tau,
+        rise_time=first_entry(acc.rise_time, e0, e1, rise_level),
+        settling_time=last_exit(acc.settling_time, settle_band),
+        reaching_time=first_entry(acc.reaching_time, jnp.abs(out0.S), jnp.abs(out1.S),
+                                  cfg.reaching_band),
+        convergence_time=last_exit(acc.convergence_time, cfg.convergence_band),
+        finite=acc.finite & _all_finite((out1, state)),
+    )
+
+
 def metrics_finalize(acc: MetricAccumulator, steady_start, t_final) -> Metrics:
     return Metrics(rise_time=acc.rise_time, settling_time=acc.settling_time,
                    steady_state_error=acc.steady_abs / (t_final - steady_start),

@@ -42,7 +42,7 @@ from .config import ConfigError
 from .closed_loop import Outputs
 from .forces import FAMILIES
 from .metrics import METRIC_NAMES
-from .rollout import make_simulator
+from .simulator import simulator
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .stats import describe, wilson_interval
 
@@ -175,13 +175,18 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
 
 
 # ----------------------------------------------------------------------------- size check
-def csv_columns(n_joints: int) -> list[str]:
-    """The columns of ``scenarios.csv``."""
+#: columns of an error-controlled study (``simulation.method`` other than rk4)
+STEP_FIELDS = ("accepted_steps", "rejected_steps", "max_error_norm", "inaccurate")
+
+
+def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
+    """The columns of ``scenarios.csv`` (with the step statistics of error control)."""
     cols = ["index"]
     cols += [f"e0_{j + 1}" for j in range(n_joints)]
     cols += [f"de0_{j + 1}" for j in range(n_joints)]
     cols += ["e0_norm", "force_amplitude", "mass_error", "coriolis_error", "gravity_error"]
     cols += [f"{m}_{j + 1}" for m in METRIC_NAMES for j in range(n_joints)]
+    cols += list(STEP_FIELDS) if adaptive else []
     cols += ["diverged", "failed"]
     return cols
 
@@ -253,13 +258,15 @@ class StudyRunner:
 
     # ------------------------------------------------------------------ evaluation
     def _study_fn(self, save=False):
-        sim = make_simulator(self.setup.grid, self.setup.metric_config, save=save)
+        sim = simulator(self.setup, save=save)
         dist, seed = self.dist, self.seed
 
         def one(system, index):
             scenario, draw = draw_scenario(dist, system, seed, index)
             rollout = sim(system, scenario)
-            return draw, (rollout.trajectory if save else rollout.metrics)
+            if save:
+                return draw, rollout.trajectory
+            return draw, (rollout.metrics, rollout.steps)
 
         return jax.jit(jax.vmap(one, in_axes=(None, 0)))
 
@@ -283,7 +290,7 @@ class StudyRunner:
         indices = np.concatenate([slice_indices(w, self.lanes, self.n) for w in slices])
         parts = [self._sharded_call(fn, indices[k:k + group])
                  for k in range(0, len(indices), group)]
-        draw, metrics = jax.tree_util.tree_map(
+        draw, (metrics, steps) = jax.tree_util.tree_map(
             lambda *a: np.concatenate([np.asarray(x) for x in a]), *parts)
         lo, hi = start - first * self.lanes, stop - first * self.lanes
         out = {"index": np.arange(start, stop, dtype=np.int64)}
@@ -291,6 +298,10 @@ class StudyRunner:
             out[f] = np.asarray(getattr(draw, f))[lo:hi]
         for name in METRIC_NAMES + ("diverged",):
             out[name] = np.asarray(getattr(metrics, name))[lo:hi]
+        if steps is not None:   # error control: how each trajectory was integrated
+            for name, value in zip(STEP_FIELDS, (steps.accepted, steps.rejected,
+                                                 steps.max_error_norm, steps.inaccurate)):
+                out[name] = np.asarray(value)[lo:hi]
         return out
 
     def _sharded_call(self, fn, indices):
@@ -362,13 +373,22 @@ class StudyRunner:
         return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     # ------------------------------------------------------------------ merge
+    @staticmethod
+    def inaccurate(data) -> np.ndarray:
+        """Flagged by error control (none on the fixed grid): neither settled nor failed."""
+        if "inaccurate" not in data:
+            return np.zeros(data["index"].shape, bool)
+        return data["inaccurate"].astype(bool)
+
     def failed(self, data) -> np.ndarray:
-        """Diverged, or not settled by the horizon (outside the settling band at the end)."""
+        """Diverged, or not settled by the horizon (outside the settling band at the end);
+        never a trajectory flagged inaccurate."""
         not_settled = np.any(data["settling_time"] >= self.t_final * (1 - 1e-9), axis=1)
-        return data["diverged"].astype(bool) | not_settled
+        return (data["diverged"].astype(bool) | not_settled) & ~self.inaccurate(data)
 
     def csv_text(self, data) -> str:
-        cols = csv_columns(data["e0"].shape[1])
+        adaptive = "inaccurate" in data
+        cols = csv_columns(data["e0"].shape[1], adaptive)
         failed = self.failed(data)
         e0_norm = np.sqrt(np.sum(data["e0"] ** 2, axis=1))
         lines = [",".join(cols)]
@@ -379,6 +399,9 @@ class StudyRunner:
             row += [repr(float(e0_norm[i]))]
             row += [repr(float(data[f][i])) for f in DRAW_FIELDS[2:]]
             row += [repr(float(x)) for m in METRIC_NAMES for x in data[m][i]]
+            if adaptive:
+                row += [str(int(data["accepted_steps"][i])), str(int(data["rejected_steps"][i])),
+                        repr(float(data["max_error_norm"][i])), str(int(data["inaccurate"][i]))]
             row += [str(int(data["diverged"][i])), str(int(failed[i]))]
             lines.append(",".join(row))
         return "\n".join(lines) + "\n"
@@ -386,9 +409,11 @@ class StudyRunner:
     def summary(self, data) -> dict:
         n_joints = data["e0"].shape[1]
         failed = self.failed(data)
-        ok = ~data["diverged"].astype(bool)
+        inaccurate = self.inaccurate(data)
+        diverged = data["diverged"].astype(bool)
+        ok = ~diverged & ~inaccurate     # the distributions: trajectories to be trusted
         k = int(failed.sum())
-        kd = int((~ok).sum())
+        kd = int(diverged.sum())
         metrics = {name: {f"joint_{j + 1}": describe(data[name][ok, j])
                           for j in range(n_joints)} for name in METRIC_NAMES}
         bounds = bounds_report(build_gains(self.cfg, jnp.float64), self.cfg["bounds"]["theta"])
@@ -416,7 +441,23 @@ class StudyRunner:
                 if ok.any() else None},
             "metrics": metrics,
             "metric_definitions": self.setup.metric_config.__dict__,
+            **({"integration": self._integration(data, inaccurate)} if "inaccurate" in data
+               else {}),
         })
+
+    def _integration(self, data, inaccurate) -> dict:
+        """The error control's report: tolerances, step counts, flagged trajectories."""
+        ki = int(inaccurate.sum())
+        sim = self.cfg["simulation"]
+        return {"method": sim["method"], "rtol": sim["rtol"], "atol": sim["atol"],
+                "max_steps": sim["max_steps"],
+                "accepted_steps": describe(data["accepted_steps"].astype(float)),
+                "rejected_steps": describe(data["rejected_steps"].astype(float)),
+                "max_error_norm": float(np.max(data["max_error_norm"])),
+                "inaccurate": {"definition": "max_steps used up, or a step forced at the "
+                               "smallest step size; counted neither as settled nor as failed",
+                               "count": ki, "rate": ki / self.n,
+                               "ci95": list(wilson_interval(ki, self.n))}}
 
     def kept_trajectories(self) -> dict | None:
         """Every signal of the first ``keep`` scenarios (for the figures)."""
@@ -442,7 +483,8 @@ class StudyRunner:
                           json.dumps(summary, indent=2, allow_nan=False) + "\n")
         kept = self.kept_trajectories()
         figures = write_figures(self.out, data, summary, kept, self.failed(data))
-        steps = self.setup.grid.n_steps
+        steps = (float(np.mean(data["accepted_steps"] + data["rejected_steps"]))
+                 if "inaccurate" in data else self.setup.grid.n_steps)
         write_json(self.out / "run_info.json", {
             "devices": [str(d) for d in self.devices], "processes": self.num_processes,
             "simulation_s_this_process": simulation_s,

@@ -33,11 +33,13 @@ class Trajectory:
 @pytree_dataclass
 class Rollout:
     """metrics: per-joint :class:`Metrics`; final_state: the loop state at ``t_final``;
-    trajectory: sampled signals, or None in metrics-only mode."""
+    trajectory: sampled signals, or None in metrics-only mode; steps: the step statistics of
+    an error-controlled run (``adaptive.StepStatistics``), None on a fixed grid."""
 
     metrics: Metrics
     final_state: LoopState
     trajectory: Trajectory | None
+    steps: object = None
 
 
 def _select(flag, new, old):

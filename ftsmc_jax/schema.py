@@ -38,6 +38,18 @@ def _check_steps(cfg):
                           f"(got {sim['dt_first']} > {sim['dt']})")
 
 
+#: the tightest relative tolerance error control can meet in float32 (~10 ulp)
+FLOAT32_RTOL = 1e-6
+
+
+def _check_tolerance(cfg):
+    sim = cfg["simulation"]
+    if (sim["method"] != "rk4" and sim["precision"] == "float32"
+            and sim["rtol"] < FLOAT32_RTOL):
+        raise ConfigError(f"simulation.rtol: {sim['rtol']:g} is below what float32 resolves; "
+                          f"use >= {FLOAT32_RTOL:g} with simulation.precision = float32")
+
+
 #: signals sampled per joint in a saved trajectory, and the copies of them a run holds at
 #: once (the scan's output, the concatenated samples, the host copy)
 SAMPLED_SIGNALS, SAMPLE_COPIES = 9, 3
@@ -139,7 +151,15 @@ SIMULATION = Section("simulation", (
     Key("growth", 1.02, rule=ABOVE_ONE, help="ratio of successive graded steps"),
     Key("save_every", 1e-3, rule=POSITIVE, unit="s"),
     Key("precision", "float64", CHOICE, choices=("float64", "float32")),
-), help="the time grid", checks=(_check_steps, _check_grid, _check_sample_size))
+    Key("method", "rk4", CHOICE, choices=("rk4", "dopri5"),
+        help="rk4: the graded fixed grid; dopri5: error-controlled Dormand-Prince 5(4), its "
+        "first step dt_first"),
+    Key("rtol", 1e-8, rule=POSITIVE, help="dopri5: relative tolerance of the error norm"),
+    Key("atol", 1e-10, rule=POSITIVE, help="dopri5: absolute tolerance of the error norm"),
+    Key("max_steps", 200_000, INTEGER, minimum=1,
+        help="dopri5: step attempts per trajectory (beyond: flagged inaccurate)"),
+), help="the time grid and the integrator",
+    checks=(_check_steps, _check_grid, _check_sample_size, _check_tolerance))
 
 INITIAL = Section("initial", (
     Key("q", [0.2, 0.2], PER_JOINT, unit="rad"),

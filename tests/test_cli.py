@@ -77,6 +77,10 @@ BAD = [
     (["--set", "nodot=3"], "nodot"),
     # samples that cannot fit in memory (1e12 of them): refused before any work
     (["--set", "simulation.t_final=1e9"], "simulation.t_final"),
+    (["--set", "simulation.method=euler"], "simulation.method"),
+    (["--set", "simulation.method=dopri5", "--set", "simulation.precision=float32"],
+     "simulation.rtol"),
+    (["--set", "simulation.max_steps=0"], "simulation.max_steps"),
 ]
 
 

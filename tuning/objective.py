@@ -31,7 +31,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from ftsmc_jax.rollout import make_simulator
+from ftsmc_jax.simulator import simulator
 from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
 
 
@@ -58,7 +58,7 @@ def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = Tr
     simulator of ``setup`` (grid, metrics, system; only the gains are replaced).
     ``checkpoint`` rematerialises each step in reverse mode (the default gradient strategy:
     ``ftsmc bench`` measured it 3.2x faster than forward mode for the 14 gain components)."""
-    sim = make_simulator(setup.grid, setup.metric_config, checkpoint=checkpoint)
+    sim = simulator(setup, checkpoint=checkpoint)
 
     def per_scenario(m):
         c = jnp.sum(m.ise)
@@ -83,7 +83,7 @@ def balanced_limit_weight(setup, gains, scenarios, balance: float = LIMIT_BALANC
     loop of ``setup`` at ``gains``: the penalty weight at which the penalty starts at
     ``balance`` times the ISE (0 when the torque never exceeds the limit: no penalty needed)."""
     sur = surrogate_setup(setup)
-    sim = make_simulator(sur.grid, sur.metric_config)
+    sim = simulator(sur)
     system = sur.system.with_gains(gains)
     m = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
     ise = float(jnp.mean(jnp.sum(m.ise, -1)))

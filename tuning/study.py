@@ -29,7 +29,7 @@ from ftsmc_jax.bounds import paper_total_bound
 from ftsmc_jax.builders import build_gains, build_setup
 from ftsmc_jax.config import ConfigError, to_toml
 from ftsmc_jax.forces import FAMILIES
-from ftsmc_jax.rollout import make_simulator
+from ftsmc_jax.simulator import simulator
 from ftsmc_jax.scenarios import ScenarioDistribution
 
 from .floor import cost_floor
@@ -263,7 +263,7 @@ def _held_out_floor(tuner, spec: TuneSpec):
 
 def _peaks_and_traces(tuner, g_start, g_tuned):
     """Held-out scenario 0 simulated with both gain sets (figure and peak torques)."""
-    sim = jax.jit(make_simulator(tuner.setup.grid, tuner.setup.metric_config, save=True))
+    sim = jax.jit(simulator(tuner.setup, save=True))
     scen = scenario_batch(tuner.dist, tuner.setup.system, tuner.opts.seed + TEST_SEED_OFFSET,
                           0, 1)
     one = jax.tree_util.tree_map(lambda a: a[0], scen)

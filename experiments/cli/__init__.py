@@ -160,20 +160,23 @@ def cmd_simulate(args) -> int:
     from ftsmc_jax.builders import build_gains, build_setup
     from ftsmc_jax.config import to_toml
     from ftsmc_jax.metrics import METRIC_NAMES
-    from ftsmc_jax.rollout import make_simulator
+    from ftsmc_jax.simulator import simulator
 
     setup = build_setup(cfg)
     grid = setup.grid
-    print(f"ftsmc simulate: {cfg['controller']['kind']}, {grid.t_final:g} s, "
-          f"{grid.n_steps:,} steps ({len(grid.graded_h):,} graded), "
-          f"{cfg['simulation']['precision']}", file=sys.stderr)
+    sim = cfg["simulation"]
+    steps = (f"{sim['method']} at rtol {sim['rtol']:g}, atol {sim['atol']:g}"
+             if sim["method"] != "rk4" else
+             f"{grid.n_steps:,} steps ({len(grid.graded_h):,} graded)")
+    print(f"ftsmc simulate: {cfg['controller']['kind']}, {grid.t_final:g} s, {steps}, "
+          f"{sim['precision']}", file=sys.stderr)
 
     def progress(cell):
         if sys.stderr.isatty():
             print(f"\r  simulating: {100 * int(cell) / grid.n_cells:5.1f} % "
                   f"(t = {int(cell) * grid.dt:.2f} s)", end="", file=sys.stderr, flush=True)
 
-    run = jax.jit(make_simulator(grid, setup.metric_config, save=True, progress=progress))
+    run = jax.jit(simulator(setup, save=True, progress=progress))
     start = time.perf_counter()
     result = jax.block_until_ready(run(setup.system, setup.scenario))
     wall = time.perf_counter() - start
@@ -194,6 +197,13 @@ def cmd_simulate(args) -> int:
                "wall_time_s": wall, "diverged": bool(m.diverged), "metrics": metrics,
                "metric_definitions": setup.metric_config.__dict__,
                "bounds": bounds_report(build_gains(cfg, jnp.float64), cfg["bounds"]["theta"])}
+    if result.steps is not None:   # error control: how the trajectory was integrated
+        s = result.steps
+        summary["integration"] = {
+            "method": sim["method"], "rtol": sim["rtol"], "atol": sim["atol"],
+            "max_steps": sim["max_steps"], "accepted_steps": int(s.accepted),
+            "rejected_steps": int(s.rejected), "max_error_norm": float(s.max_error_norm),
+            "min_step": float(s.min_step), "inaccurate": bool(s.inaccurate)}
 
     with staged_output(args.out) as stage:
         np.savez(stage / "trajectory.npz", **traj)

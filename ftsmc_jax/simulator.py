@@ -1,0 +1,31 @@
+"""The simulator a configuration asks for: the fixed graded grid (``simulation.method =
+"rk4"``, ``ftsmc_jax.rollout``) or error control (``"dopri5"``, ``ftsmc_jax.adaptive``).
+
+Both return a pure ``run(system, scenario) -> Rollout``; studies call :func:`simulator`
+instead of choosing themselves.
+"""
+from __future__ import annotations
+
+from .adaptive import make_adaptive_simulator, tolerances_from_config
+from .builders import Setup
+from .rollout import make_simulator
+
+
+def is_adaptive(setup: Setup) -> bool:
+    return setup.config["simulation"]["method"] != "rk4"
+
+
+def simulator(setup: Setup, *, save: bool = False, checkpoint: bool = False, progress=None,
+              progress_updates: int = 50, metric_config=None):
+    """``run(system, scenario) -> Rollout`` for ``setup``'s grid or tolerances.
+    ``checkpoint``: for reverse-mode gradients (the fixed grid rematerialises each step; the
+    error-controlled loop becomes a scan over ``max_steps`` checkpointed attempts).
+    ``progress`` is honoured on the fixed grid only. ``metric_config`` replaces the setup's."""
+    metrics = metric_config or setup.metric_config
+    if is_adaptive(setup):
+        sim = setup.config["simulation"]
+        return make_adaptive_simulator(setup.grid.t_final, sim["save_every"], metrics,
+                                       tolerances_from_config(setup.config), save=save,
+                                       differentiable=checkpoint)
+    return make_simulator(setup.grid, metrics, save=save, checkpoint=checkpoint,
+                          progress=progress, progress_updates=progress_updates)
