@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: demo test test-fast clean
+.PHONY: demo test test-fast test-reference clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -26,10 +26,16 @@ demo: $(STAMP)
 # workers halve the wall time); one compilation cache serves both workers and the
 # subprocesses the tests start (tests/conftest.py).
 test: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 --durations=15
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not reference" \
+		--durations=15
 
 test-fast: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not slow"
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not slow and not reference"
+
+# The simulator against scipy on 26 cases (computes the references: ~15 min on 2 cores; set
+# FTSMC_REFERENCE_CACHE to a folder to keep them).
+test-reference: $(TEST_STAMP)
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -s -m reference
 
 clean:
 	rm -rf out .pytest_cache .jit-cache

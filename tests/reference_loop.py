@@ -2,6 +2,13 @@
 §1-4 without importing ftsmc_jax, for checking the JAX simulator against scipy's integrators.
 
 State vector: [q (2), dq (2), z (2), W (nodes x 2, row-major)].
+
+Parameters (``make_rhs`` keyword overrides of ``PAPER``): arm ``m``, ``l``, ``g``; plant errors
+``err = (dM, dC, dG)``; force amplitude ``A`` (paper shape ``A [sin t, cos t]`` N); per-joint
+gains ``k1..k5`` and exponents ``a1, b1, a2, b2``; network and filter; the comparison law's
+``nt_*``; and the actuator limit ``torque_limit`` (N m, 0 = none): each joint's commanded
+torque is clipped to [-L, L] before the plant, in plain joint coordinates. The singular term
+``|e|^(a1-1) e'`` is integrated as it is (no surface chart): scipy's error control handles it.
 """
 from __future__ import annotations
 
@@ -12,7 +19,7 @@ import numpy as np
 PAPER = dict(m=(2.0, 0.85), l=(0.35, 0.31), g=9.81, err=(0.2, 0.2, 0.2), A=0.5,
              k1=(50.0, 20.0), k2=(10.0, 20.0), k3=(10.0, 20.0), k4=(15.0, 50.0),
              k5=(15.0, 50.0), a1=0.8, b1=1.2, a2=0.5, b2=5.0, nodes=16, width=1.5,
-             c=(-1.5, 1.5), gamma=10.0, sigma=0.05, tf=1e-3,
+             c=(-1.5, 1.5), gamma=10.0, sigma=0.05, tf=1e-3, torque_limit=0.0,
              nt_beta=1.0, nt_p=5.0, nt_q=3.0, nt_K=(50.0, 50.0), nt_phi=0.002)
 
 
@@ -32,6 +39,9 @@ def make_rhs(controller="ftsmc-rbf", **over):
     K = p["nt_K"]
     r_nt = p["nt_p"] / p["nt_q"]
     inv2w2 = 1.0 / (2 * p["width"] ** 2)
+    limit = float(p["torque_limit"])
+    if limit < 0:
+        raise ValueError(f"torque_limit must be >= 0 (got {limit})")
 
     def sig(x, a):
         return math.copysign(abs(x) ** a, x) if x != 0 else 0.0
@@ -87,6 +97,9 @@ def make_rhs(controller="ftsmc-rbf", **over):
         a_1, a_2 = v1 + dd1, v2 + dd2
         tau1 = m11 * a_1 + m12 * a_2 + cq1 + g1 - w1
         tau2 = m12 * a_1 + m22 * a_2 + cq2 + g2 - w2
+        if limit > 0:   # actuator limit: each joint's torque clipped to [-L, L]
+            tau1 = min(limit, max(-limit, tau1))
+            tau2 = min(limit, max(-limit, tau2))
         r1 = tau1 - jtf1 - (1 + dC) * cq1 - (1 + dG) * g1
         r2 = tau2 - jtf2 - (1 + dC) * cq2 - (1 + dG) * g2
         ddq1 = (m22 * r1 - m12 * r2) / det / (1 + dM)

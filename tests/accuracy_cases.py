@@ -1,0 +1,384 @@
+"""The accuracy cases of the error-control work and their scipy references.
+
+26 cases of the proposed law (``ftsmc-rbf``) over 2 s: 24 seeded random ones (cases 0-7 paper
+gains, 8-15 other gains, 16-23 the 50 N m torque limit with the paper's gains) and two named
+sensitive ones. Each case gives the ftsmc_jax configuration overrides (:meth:`Case.overrides`)
+and the keyword arguments of the independent NumPy loop (:meth:`Case.reference_kwargs`, for
+``reference_loop.make_rhs``).
+
+:func:`reference_solution` integrates a case with scipy on the NumPy loop and returns q at
+t = 0, 1 ms, ..., t_final. Results are cached as .npz files in ``$FTSMC_REFERENCE_CACHE``
+(default: one temporary directory per process), keyed by a hash of the case, the method and
+its settings, and the source of ``reference_loop.py`` (so an edit of the loop never reuses a
+stale result). :func:`reference_solutions` computes many at once on at most 2 processes.
+
+A solve that fails or runs past ``$FTSMC_REFERENCE_MAX_SECONDS`` (300) is cached as failed
+(``ok`` False, with the message and the time reached; delete its file to retry). Where one of
+the two methods fails, :func:`references_with_fallback` adds LSODA, and :func:`reference_pair`
+takes the first two that succeed. Run as a script to fill the cache and print timings::
+
+    FTSMC_REFERENCE_CACHE=/tmp/ftsmc-refs python tests/accuracy_cases.py [--processes 2]
+
+This module does not import ftsmc_jax.
+"""
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import pathlib
+import tempfile
+import time
+
+import numpy as np
+
+try:
+    from reference_loop import PAPER, initial_vector, make_rhs
+except ImportError:    # imported as tests.accuracy_cases
+    from .reference_loop import PAPER, initial_vector, make_rhs
+
+#: the seed of the random cases (fixed: the cached references are keyed by the cases' values)
+CASE_SEED = 20260112
+HORIZON = 2.0
+SAMPLE = 1e-3                       # s between reference samples
+TORQUE_LIMIT = 50.0                 # N m, cases 16-23 and "torque-limited"
+PLANT_ERROR = 0.3                   # plant errors uniform in [-0.3, 0.3]
+FORCE_MAX = 5.0                     # N, force amplitude uniform in [0, 5]
+E0_MAX, DE0_MAX = 1.0, 1.0          # rad, rad/s: per component, around the reference's start
+#: the paper's reference at t = 0: q_d = (0.14 sin(t/2), 0.14 cos(t/2))
+Q_REF0 = (0.0, 0.14)
+DQ_REF0 = (0.07, 0.0)
+
+GAIN_KEYS = ("k1", "k2", "k3", "k4", "k5")
+EXPONENT_KEYS = (("alpha1", "a1"), ("beta1", "b1"), ("alpha2", "a2"), ("beta2", "b2"))
+
+#: scipy settings per method: the primary reference and two independent second opinions
+METHODS = {
+    "DOP853": dict(rtol=1e-12, atol=1e-14, first_step=1e-12),
+    "Radau": dict(rtol=1e-11, atol=1e-13, first_step=1e-12),
+    "LSODA": dict(rtol=1e-12, atol=1e-14, first_step=1e-12),
+}
+PRIMARY = "DOP853"
+#: measured on "sensitive": Radau 7.8e-11 from DOP853 (LSODA 1.9e-8); Radau costs ~2-4x DOP853
+SECONDARY = "Radau"
+
+
+def _fmt(x: float) -> str:
+    """A float in TOML syntax that reads back to the same double."""
+    return repr(float(x))
+
+
+def _vec(v) -> str:
+    return "[" + ", ".join(_fmt(x) for x in v) + "]"
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    """One accuracy case: initial state, plant errors (dM, dC, dG), paper-shape force amplitude
+    ``A`` (N), optional gains (``None``: the paper's; else a tuple of (name, value) pairs with
+    the config's names k1..k5 (per joint), alpha1, beta1, alpha2, beta2), torque limit (N m,
+    0 = none), horizon."""
+
+    name: str
+    q0: tuple
+    dq0: tuple
+    force: float
+    errors: tuple = (0.2, 0.2, 0.2)
+    gains: tuple | None = None
+    torque_limit: float = 0.0
+    t_final: float = HORIZON
+    controller: str = "ftsmc-rbf"
+
+    @property
+    def gain_dict(self) -> dict:
+        return dict(self.gains) if self.gains else {}
+
+    @property
+    def structure(self) -> tuple:
+        """What fixes the simulator's compiled program: cases with equal structure batch
+        together (they differ only in array values)."""
+        return (self.controller, self.torque_limit > 0, self.t_final)
+
+    def overrides(self) -> list[str]:
+        """``--set`` style overrides of the ftsmc_jax configuration."""
+        dM, dC, dG = self.errors
+        out = [f'controller.kind="{self.controller}"',
+               f"simulation.t_final={_fmt(self.t_final)}",
+               f"initial.q={_vec(self.q0)}", f"initial.dq={_vec(self.dq0)}",
+               f"plant.mass_error={_fmt(dM)}", f"plant.coriolis_error={_fmt(dC)}",
+               f"plant.gravity_error={_fmt(dG)}",
+               'disturbance.kind="paper"', f"disturbance.amplitude={_fmt(self.force)}",
+               f"controller.torque_limit={_fmt(self.torque_limit)}"]
+        for k, v in self.gain_dict.items():
+            out.append(f"controller.{k}=" + (_vec(v) if k in GAIN_KEYS else _fmt(v)))
+        return out
+
+    def reference_kwargs(self) -> dict:
+        """Keyword arguments of ``reference_loop.make_rhs``."""
+        kw = dict(controller=self.controller, err=tuple(float(x) for x in self.errors),
+                  A=float(self.force), torque_limit=float(self.torque_limit))
+        g = self.gain_dict
+        for k in GAIN_KEYS:
+            if k in g:
+                kw[k] = tuple(float(x) for x in g[k])
+        for cfg_name, ref_name in EXPONENT_KEYS:
+            if cfg_name in g:
+                kw[ref_name] = float(g[cfg_name])
+        return kw
+
+    def initial_vector(self):
+        return initial_vector(self.q0, self.dq0, PAPER["nodes"])
+
+    def times(self) -> np.ndarray:
+        return np.linspace(0.0, self.t_final, int(round(self.t_final / SAMPLE)) + 1)
+
+    def key(self, method: str) -> str:
+        """Cache key: the case's values, the method and its settings, the loop's source."""
+        blob = json.dumps({"case": dataclasses.asdict(self), "method": method,
+                           "settings": METHODS[method], "loop": _loop_source_hash()},
+                          sort_keys=True, default=list)
+        return hashlib.sha256(blob.encode()).hexdigest()[:20]
+
+
+def _loop_source_hash() -> str:
+    src = pathlib.Path(__file__).with_name("reference_loop.py").read_bytes()
+    return hashlib.sha256(src).hexdigest()
+
+
+def random_cases(seed: int = CASE_SEED) -> list[Case]:
+    """The 24 seeded random cases (0-7 paper gains, 8-15 other gains, 16-23 torque limit)."""
+    rng = np.random.default_rng(seed)
+    cases = []
+    for i in range(24):
+        e0 = rng.uniform(-E0_MAX, E0_MAX, 2)
+        de0 = rng.uniform(-DE0_MAX, DE0_MAX, 2)
+        force = rng.uniform(0.0, FORCE_MAX)
+        errors = rng.uniform(-PLANT_ERROR, PLANT_ERROR, 3)
+        gains = None
+        limit = 0.0
+        if 8 <= i < 16:
+            g = [(k, tuple(float(x) for x in np.asarray(PAPER[k]) * rng.uniform(0.5, 2.0, 2)))
+                 for k in GAIN_KEYS]
+            g += [("alpha1", float(rng.uniform(0.55, 0.9))),
+                  ("beta1", float(rng.uniform(1.1, 1.5))),
+                  ("alpha2", float(rng.uniform(0.55, 0.9))),
+                  ("beta2", float(rng.uniform(3.0, 6.0)))]
+            gains = tuple(g)
+        elif i >= 16:
+            limit = TORQUE_LIMIT
+        kind = "paper" if i < 8 else "gains" if i < 16 else "limit"
+        cases.append(Case(name=f"{i:02d}-{kind}",
+                          q0=tuple(float(r + e) for r, e in zip(Q_REF0, e0)),
+                          dq0=tuple(float(r + e) for r, e in zip(DQ_REF0, de0)),
+                          force=float(force), errors=tuple(float(x) for x in errors),
+                          gains=gains, torque_limit=limit))
+    return cases
+
+
+#: two sensitive cases: the fixed grid is off by more than 1e-4 rad on both
+SENSITIVE = Case(name="sensitive", q0=(-0.5, 0.8), dq0=(1.0, -0.5), force=5.0)
+TORQUE_LIMITED = Case(name="torque-limited", q0=(0.2, 0.2), dq0=(0.1, -0.1), force=0.5,
+                      torque_limit=TORQUE_LIMIT)
+EXTRA_CASES = [SENSITIVE, TORQUE_LIMITED]
+
+
+def all_cases() -> list[Case]:
+    return random_cases() + EXTRA_CASES
+
+
+# ------------------------------------------------------------------------ scipy references
+def cache_dir() -> pathlib.Path:
+    global _DEFAULT_CACHE
+    path = os.environ.get("FTSMC_REFERENCE_CACHE")
+    if not path:
+        if _DEFAULT_CACHE is None:
+            _DEFAULT_CACHE = tempfile.mkdtemp(prefix="ftsmc-refs-")
+            os.environ["FTSMC_REFERENCE_CACHE"] = _DEFAULT_CACHE   # for worker processes
+        path = _DEFAULT_CACHE
+    p = pathlib.Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+_DEFAULT_CACHE = None
+
+
+def cache_path(case: Case, method: str) -> pathlib.Path:
+    return cache_dir() / f"{case.name}-{method}-{case.key(method)}.npz"
+
+
+#: wall-clock cap of one scipy solve (s); a solve that runs past it is recorded as failed
+MAX_SECONDS = float(os.environ.get("FTSMC_REFERENCE_MAX_SECONDS", "300"))
+
+
+class _OutOfTime(Exception):
+    pass
+
+
+def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict:
+    """One scipy solve (no cache): t, q, dq at the samples, the run time and solver counts;
+    or, where scipy fails or the solve runs past ``max_seconds``, ``ok = False`` with the
+    message and the time reached."""
+    from scipy.integrate import solve_ivp
+
+    rhs, _ = make_rhs(**case.reference_kwargs())
+    start = time.perf_counter()
+    calls = [0, 0.0]
+
+    def timed_rhs(t, y):
+        calls[0] += 1
+        calls[1] = max(calls[1], t)
+        if calls[0] % 2000 == 0 and time.perf_counter() - start > max_seconds:
+            raise _OutOfTime
+        return rhs(t, y)
+
+    try:
+        sol = solve_ivp(timed_rhs, (0.0, case.t_final), case.initial_vector(), method=method,
+                        t_eval=case.times(), **METHODS[method])
+        message = "" if sol.status == 0 else str(sol.message)
+    except _OutOfTime:
+        sol, message = None, f"ran past {max_seconds:g} s"
+    elapsed = time.perf_counter() - start
+    if message:
+        return dict(ok=False, message=message, seconds=elapsed, nfev=calls[0],
+                    t_reached=calls[1], max_seconds=max_seconds)
+    return dict(ok=True, t=sol.t, q=sol.y[:2].T.copy(), dq=sol.y[2:4].T.copy(),
+                seconds=elapsed, nfev=sol.nfev, njev=sol.njev, nlu=sol.nlu)
+
+
+def load(case: Case, method: str) -> dict | None:
+    """The cached result (a failed solve included: ``ok`` False), or None."""
+    path = cache_path(case, method)
+    if not path.exists():
+        return None
+    with np.load(path) as f:
+        out = {k: f[k] for k in f.files}
+    out["ok"] = bool(out.get("ok", True))
+    return out
+
+
+def solve_and_store(case: Case, method: str) -> dict:
+    cached = load(case, method)
+    if cached is not None:
+        return cached
+    out = integrate(case, method)
+    path = cache_path(case, method)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+    np.savez(tmp, **out)
+    os.replace(tmp, path)             # atomic: concurrent readers see all or nothing
+    out["ok"] = bool(out["ok"])
+    return out
+
+
+def _nice_worker(level: int = 10):
+    """Pool initializer: worker processes run at nice ``level`` (the main one is left as is)."""
+    try:
+        os.nice(max(0, level - os.nice(0)))
+    except (AttributeError, OSError):
+        pass
+
+
+def reference_solution(case: Case, method: str = PRIMARY) -> np.ndarray:
+    """q (N, 2) at t = 0, 1 ms, ..., t_final from scipy's ``method`` on the NumPy loop,
+    from the cache or computed (and cached)."""
+    out = solve_and_store(case, method)
+    if not out["ok"]:
+        raise RuntimeError(f"{case.name} {method}: no reference ({out['message']}, reached "
+                           f"t = {float(out['t_reached']):.6g} s in {float(out['seconds']):.0f} s)")
+    return out["q"]
+
+
+def reference_solutions(cases, methods=(PRIMARY, SECONDARY), processes: int = 2) -> dict:
+    """{(case name, method): result dict} for every pair, the missing ones computed on at most
+    ``processes`` processes (at nice 10), longest-expected first."""
+    pairs = [(c, m) for c in cases for m in methods]
+    out, todo = {}, []
+    for c, m in pairs:
+        r = load(c, m)
+        if r is None:
+            todo.append((c, m))
+        else:
+            out[(c.name, m)] = r
+    if todo:
+        cache_dir()            # fix the directory before the workers start
+        if processes <= 1 or len(todo) == 1:
+            for c, m in todo:
+                out[(c.name, m)] = solve_and_store(c, m)
+        else:
+            with cf.ProcessPoolExecutor(max_workers=processes, initializer=_nice_worker) as pool:
+                futures = {pool.submit(solve_and_store, c, m): (c, m) for c, m in todo}
+                for f in cf.as_completed(futures):
+                    c, m = futures[f]
+                    out[(c.name, m)] = f.result()
+    return out
+
+
+#: the methods in order of preference; a case's reference pair is the first two that succeed
+METHOD_ORDER = (PRIMARY, SECONDARY, "LSODA")
+
+
+def references_with_fallback(cases, processes: int = 2) -> dict:
+    """{(case name, method): result} for the primary and secondary method on every case, and
+    for the third (LSODA) where exactly one of them failed (it could not make a pair where
+    both did)."""
+    res = reference_solutions(cases, (PRIMARY, SECONDARY), processes=processes)
+    short = [c for c in cases
+             if res[(c.name, PRIMARY)]["ok"] + res[(c.name, SECONDARY)]["ok"] == 1]
+    if short:
+        res.update(reference_solutions(short, (METHOD_ORDER[2],), processes=processes))
+    return res
+
+
+def reference_pair(case: Case, results: dict):
+    """``(method_a, q_a, method_b, q_b)`` from the first two methods of ``METHOD_ORDER`` that
+    solved ``case``, or None where fewer than two did."""
+    good = [(m, results[(case.name, m)]["q"]) for m in METHOD_ORDER
+            if (case.name, m) in results and results[(case.name, m)]["ok"]]
+    if len(good) < 2:
+        return None
+    return (*good[0], *good[1])
+
+
+def _main():
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--processes", type=int, default=2)
+    ap.add_argument("--methods", default="fallback",
+                    help="comma-separated scipy methods, or 'fallback' (primary and secondary, "
+                         "LSODA where either fails)")
+    ap.add_argument("--cases", default="", help="comma-separated case names (default: all)")
+    args = ap.parse_args()
+    methods = args.methods.split(",")
+    cases = all_cases()
+    if args.cases:
+        wanted = set(args.cases.split(","))
+        cases = [c for c in cases if c.name in wanted]
+    if args.methods == "fallback":
+        methods = list(METHOD_ORDER)
+        res = references_with_fallback(cases, processes=min(2, args.processes))
+    else:
+        res = reference_solutions(cases, methods, processes=min(2, args.processes))
+    print(f"cache: {cache_dir()}")
+    for c in cases:
+        row = [f"{c.name:16s}"]
+        for m in methods:
+            if (c.name, m) not in res:
+                continue
+            r = res[(c.name, m)]
+            row.append(f"{m} {float(r['seconds']):7.1f} s nfev {int(r['nfev']):8d}"
+                       + ("" if r["ok"] else f" FAILED at t = {float(r['t_reached']):.4g} "
+                          f"({r['message']})"))
+        pair = reference_pair(c, res)
+        if pair:
+            row.append(f"{pair[0]}/{pair[2]} agree {np.abs(pair[1] - pair[3]).max():.2e}")
+        else:
+            row.append("NO REFERENCE PAIR")
+        print("  ".join(row), flush=True)
+
+
+if __name__ == "__main__":
+    _main()
