@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 
 
 def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
@@ -22,3 +23,8 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
         return c
 
     return wrap if cls is None else wrap(cls)
+
+
+def tree_select(flag, new, old):
+    """``new`` where ``flag`` else ``old``, leaf by leaf (a masked update inside a loop)."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)

@@ -35,11 +35,11 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from ._pytree import pytree_dataclass, tree_select
 from .closed_loop import Scenario, System, closed_loop_rhs, initial_state
 from .metrics import (MetricConfig, metrics_finalize, metrics_init, metrics_update_interval)
 from .rollout import Rollout, Trajectory
-from .surface_chart import chart_gamma, chart_offset, chart_rhs
+from .surface_chart import enter_chart
 
 # Dormand and Prince (1980), RK5(4)7M; b of order 5 (FSAL: the 7th stage is f(t + h, y1)).
 _C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
@@ -140,10 +140,6 @@ def error_norm(error, y0, y1, tol: Tolerances):
     return jnp.sqrt(total / count)
 
 
-def _select(flag, new, old):
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)
-
-
 def make_adaptive_simulator(t_final: float, save_every: float,
                             metric_config: MetricConfig = MetricConfig(),
                             tolerances: Tolerances = Tolerances(), *, save: bool = False,
@@ -167,12 +163,9 @@ def make_adaptive_simulator(t_final: float, save_every: float,
             t, x, h_prop, norm_prev, acc, stats, samples, k_next, tries = carry
             h = jnp.minimum(jnp.minimum(h_prop, h_max), t_end - t)
             if chart:
-                torque = f(t, x)[1].tau if system.torque_limited else None
-                gamma = chart_gamma(system, scenario, torque)
-                rhs = lambda s, v: chart_rhs(system, scenario, gamma, s, v)  # noqa: E731
-                y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
+                rhs, y, leave = enter_chart(system, scenario, t, x)
             else:
-                rhs, y = f, x
+                rhs, y, leave = f, x, (lambda t1, y1: y1)
             k1, out_start = rhs(t, y)
             y1, err, ks, out_end = dopri5_step(rhs, t, y, h, k1)
             norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
@@ -187,8 +180,7 @@ def make_adaptive_simulator(t_final: float, save_every: float,
                               tol.factor_min, tol.factor_max)
             h_next = jnp.maximum(h * factor, tol.h_min)
             t1 = t + h
-            x1 = (y1.replace(dq=y1.dq - chart_offset(system, t1, y1.q, gamma)) if chart
-                  else y1)
+            x1 = leave(t1, y1)
             new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
                                               out_start, out_end, x1)
             new_stats = StepStatistics(
@@ -197,27 +189,27 @@ def make_adaptive_simulator(t_final: float, save_every: float,
                                                                            jnp.inf)),
                 min_step=jnp.minimum(stats.min_step, h),
                 inaccurate=stats.inaccurate | (at_floor & ~(finite & (norm <= 1.0))))
-            new_samples, new_k = samples, k_next
-            if save:
-                ts = k_next.astype(dtype) * save_every
-                has = (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
-                theta = jnp.clip((ts - t) / h, 0.0, 1.0)
-                ys = dense_output(y, y1, ks, h, theta)
-                out_s = rhs(ts, ys)[1]
-                written = jax.tree_util.tree_map(
-                    lambda buf, v: buf.at[jnp.minimum(k_next, n_samples - 1)].set(v),
-                    samples, out_s)
-                new_samples = _select(has, written, samples)
-                new_k = k_next + has.astype(k_next.dtype)
             active = t < t_end
             take = active & accept
+            new_samples, new_k = samples, k_next
+            if save:
+                # at most one sample per accepted step (h <= save_every): one entry of the
+                # buffer is written (not a select over the whole buffer each attempt)
+                ts = k_next.astype(dtype) * save_every
+                write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
+                idx = jnp.minimum(k_next, n_samples - 1)
+                out_s = rhs(ts, dense_output(y, y1, ks, h, jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
+                new_samples = jax.tree_util.tree_map(
+                    lambda buf, v: buf.at[idx].set(jnp.where(write, v, buf[idx])), samples,
+                    out_s)
+                new_k = k_next + write.astype(k_next.dtype)
             t_out = jnp.where(take, jnp.where(t_end - t1 <= 1e-12 * t_final, t_end, t1), t)
-            return (t_out, _select(take, x1, x), jnp.where(active, h_next, h_prop),
+            return (t_out, tree_select(take, x1, x), jnp.where(active, h_next, h_prop),
                     jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
-                    _select(take, new_acc, acc), _select(take, new_stats, stats.replace(
+                    tree_select(take, new_acc, acc), tree_select(take, new_stats, stats.replace(
                         rejected=stats.rejected + (active & ~accept).astype(
                             stats.rejected.dtype))),
-                    _select(take, new_samples, samples), jnp.where(take, new_k, k_next),
+                    new_samples, new_k,
                     tries + active.astype(tries.dtype))
 
         zero_i = jnp.zeros((), jnp.int32)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
@@ -35,6 +34,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import study
+from ._machine import format_bytes, memory_bytes
 from ._output import json_safe, write_npz_atomic, write_text_atomic
 from .bounds import bounds_report
 from .builders import build_gains, build_setup
@@ -191,13 +191,6 @@ def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
     return cols
 
 
-def _size(n_bytes: float) -> str:
-    for unit, scale in (("PiB", 2**50), ("TiB", 2**40), ("GiB", 2**30)):
-        if n_bytes >= scale:
-            return f"{n_bytes / scale:.3g} {unit}"
-    return f"{n_bytes / 2**20:.3g} MiB"
-
-
 def check_fits(n: int, n_joints: int, out_dir) -> None:
     """Refuse (one-line :class:`ConfigError` naming ``--n``) a study whose scenario table
     cannot fit this machine: the merge holds every chunk's arrays and the text of
@@ -207,17 +200,17 @@ def check_fits(n: int, n_joints: int, out_dir) -> None:
     text = values * TEXT_BYTES_PER_VALUE
     arrays = values * ARRAY_BYTES_PER_VALUE
     memory_needed, disk_needed = arrays + 2 * text, arrays + text
-    memory = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    memory = memory_bytes()
     parent = Path(out_dir).absolute()
     while not parent.exists():
         parent = parent.parent
     disk = shutil.disk_usage(parent).free
     if memory_needed > memory or disk_needed > disk:
         raise ConfigError(
-            f"--n {n}: the scenario table ({_size(text)} of scenarios.csv, "
-            f"{_size(arrays)} of arrays) cannot fit this machine: the merge needs about "
-            f"{_size(memory_needed)} of memory ({_size(memory)} here) and "
-            f"{_size(disk_needed)} of disk ({_size(disk)} free at {parent})")
+            f"--n {n}: the scenario table ({format_bytes(text)} of scenarios.csv, "
+            f"{format_bytes(arrays)} of arrays) cannot fit this machine: the merge needs about "
+            f"{format_bytes(memory_needed)} of memory ({format_bytes(memory)} here) and "
+            f"{format_bytes(disk_needed)} of disk ({format_bytes(disk)} free at {parent})")
 
 
 # ----------------------------------------------------------------------------- the engine

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass
+from ._pytree import pytree_dataclass, tree_select
 from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
 from .grid import TimeGrid
 from .metrics import MetricConfig, Metrics, metrics_finalize, metrics_init, metrics_update
@@ -40,10 +40,6 @@ class Rollout:
     final_state: LoopState
     trajectory: Trajectory | None
     steps: object = None
-
-
-def _select(flag, new, old):
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)
 
 
 def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(), *,
@@ -114,7 +110,7 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
                 def inner(c, j):
                     loop, sample = c
                     loop, out = uniform_body(loop, None)
-                    return (loop, _select(j == 0, out, sample)), None
+                    return (loop, tree_select(j == 0, out, sample)), None
 
                 (carry, sample), _ = jax.lax.scan(inner, (carry, out0),
                                                   jnp.arange(stride), unroll=unroll)

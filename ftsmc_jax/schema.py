@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+from ._machine import format_bytes, memory_bytes
 from .config_keys import (ABOVE_ONE, CHOICE, DERIVED, INTEGER, LIST, MODEL_ERROR, NONNEGATIVE,
                           PER_JOINT, POSITIVE, UNIT_INTERVAL, ConfigError, Key, Section)
 from .controllers import controller_sections, names
@@ -55,13 +56,6 @@ def _check_tolerance(cfg):
 SAMPLED_SIGNALS, SAMPLE_COPIES = 9, 3
 
 
-def memory_bytes() -> int:
-    """Physical memory of this machine (bytes)."""
-    import os
-
-    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-
-
 def _check_sample_size(cfg):
     """A saved trajectory must fit in memory: refuse it before any work starts."""
     sim = cfg["simulation"]
@@ -71,16 +65,9 @@ def _check_sample_size(cfg):
     if size > memory_bytes():
         raise ConfigError(
             f"simulation.t_final: {sim['t_final']:g} s sampled every {sim['save_every']:g} s "
-            f"is {samples:.3g} samples, {_bytes(size)} in memory, more than this machine's "
-            f"{_bytes(memory_bytes())}; shorten simulation.t_final or raise "
+            f"is {samples:.3g} samples, {format_bytes(size)} in memory, more than this machine's "
+            f"{format_bytes(memory_bytes())}; shorten simulation.t_final or raise "
             "simulation.save_every")
-
-
-def _bytes(size: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
-        if size < 1024 or unit == "PiB":
-            return f"{size:.3g} {unit}"
-        size /= 1024
 
 
 def _check_grid(cfg):

@@ -86,14 +86,29 @@ def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
     return dx.replace(dq=dp), out
 
 
-def chart_step(stepper, system: System, scenario: Scenario, t, x: LoopState, h):
-    """One step of ``stepper`` (``ftsmc_jax.steppers``) from ``(t, x)`` taken in the surface
-    chart: ``x`` is mapped to the chart, stepped, and mapped back with the same chart. The
-    signals returned are those at ``(t, x)`` (the stepper's aux)."""
+def enter_chart(system: System, scenario: Scenario, t, x: LoopState):
+    """The chart of a step from ``(t, x)``: ``(rhs, y, leave)`` with ``rhs(t, y)`` the loop in
+    the chart, ``y`` the state ``x`` in it, and ``leave(t1, y1)`` the plain state of a chart
+    state at ``t1`` (the same chart for the whole step)."""
     # with a torque limit the chart depends on which torques are clipped now
     torque = (closed_loop_rhs(system, scenario, t, x)[1].tau if system.torque_limited
               else None)
     gamma = chart_gamma(system, scenario, torque)
     y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
-    y1, out = stepper(lambda s, v: chart_rhs(system, scenario, gamma, s, v), t, y, h)
-    return y1.replace(dq=y1.dq - chart_offset(system, t + h, y1.q, gamma)), out
+
+    def rhs(s, v):
+        return chart_rhs(system, scenario, gamma, s, v)
+
+    def leave(t1, y1):
+        return y1.replace(dq=y1.dq - chart_offset(system, t1, y1.q, gamma))
+
+    return rhs, y, leave
+
+
+def chart_step(stepper, system: System, scenario: Scenario, t, x: LoopState, h):
+    """One step of ``stepper`` (``ftsmc_jax.steppers``) from ``(t, x)`` taken in the surface
+    chart: ``x`` is mapped to the chart, stepped, and mapped back with the same chart. The
+    signals returned are those at ``(t, x)`` (the stepper's aux)."""
+    rhs, y, leave = enter_chart(system, scenario, t, x)
+    y1, out = stepper(rhs, t, y, h)
+    return leave(t + h, y1), out

@@ -9,7 +9,8 @@ import pytest
 
 from ftsmc_jax import controllers
 from ftsmc_jax.config import ConfigError, resolve_config, to_toml, validate
-from ftsmc_jax.schema import SECTIONS, memory_bytes, readme_table
+from ftsmc_jax._machine import memory_bytes
+from ftsmc_jax.schema import SECTIONS, readme_table
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

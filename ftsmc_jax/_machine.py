@@ -1,0 +1,17 @@
+"""What this machine holds: the size checks that refuse a run before any work starts."""
+from __future__ import annotations
+
+import os
+
+
+def memory_bytes() -> int:
+    """Physical memory of this machine (bytes)."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def format_bytes(size: float) -> str:
+    """``size`` bytes in binary units, three significant digits (``"393 TiB"``)."""
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if size < 1024 or unit == "PiB":
+            return f"{size:.3g} {unit}"
+        size /= 1024
