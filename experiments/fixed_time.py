@@ -65,7 +65,14 @@ class FixedTimeSpec(study.ConfiguredSpec):
                   "metrics.reaching_band": self.reach_band}
         if kind is not None:
             values["controller.kind"] = kind
-        return self.source.resolve(values=values)
+        return self.source.resolve(values=values, base=FIXED_TIME_BASE)
+
+
+#: the study's own default: the fixed grid. Its ideal-plant runs converge exactly in finite
+#: time and then sit on the non-Lipschitz point e = S = 0 of (8)-(9), where error control at
+#: the default tolerance resolves the chatter of any discretisation: ~3e5 steps per simulated
+#: second (measured, docs/model.md §6). A configuration that sets the method is obeyed.
+FIXED_TIME_BASE = {"simulation": {"method": "rk4"}}
 
 
 @dataclasses.dataclass(frozen=True)

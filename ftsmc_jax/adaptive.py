@@ -10,12 +10,14 @@ step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h * safet
 norm_prev^b2``). A rejected step is retried from the same state with a smaller step.
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
-in every stage, chart controllers are stepped in the surface chart (chosen at each attempt's
-start), and the metrics are accumulated inside the loop, here over each accepted interval
-``[t0, t1]`` by the trapezoidal rule with event crossings placed by linear interpolation
-(``metrics_update_interval``). Samples every ``save_every`` come from the method's own
-4th-order dense output; steps are at most ``save_every`` long, so each step holds at most one
-sample.
+in every stage, chart controllers are stepped in the surface chart, and the metrics are
+accumulated inside the loop, here over each accepted interval ``[t0, t1]``
+(``metrics_update_interval``: the ISE and the error's event times on the cubic Hermite
+interpolant of e, the rest by the trapezoidal rule). Samples every ``save_every`` come from the
+method's own 4th-order dense output; steps are at most ``save_every`` long, so each step
+holds at most one sample. With samples, the loop runs one while loop per sample interval and
+emits each sample as a scan output (under ``vmap`` a buffer written at a per-lane index
+inside a while loop is copied at every attempt).
 
 Loop: a ``lax.while_loop`` over attempts that stops when every trajectory of a batch has
 reached ``t_final`` or used ``max_steps`` attempts (``differentiable=False``), or a
@@ -25,8 +27,22 @@ memory is ~ the carry times ``max_steps``). The step-size decisions are treated 
 (``stop_gradient`` on the error norm): the gradient is that of the solution on the step
 sequence taken, which is what a finite difference with the same steps measures.
 
-A trajectory is flagged ``inaccurate`` when it used up ``max_steps`` before ``t_final``, or
-when a step had to be accepted at the floor ``h_min`` with its error norm above 1.
+The pair is used first-same-as-last: the seventh stage of an accepted step, ``f(t + h, y1)``,
+is the next step's first, so a step costs six evaluations of the loop (seven where the
+torque limit makes the chart change from step to step, docs/model.md §6).
+
+A trajectory whose step size collapses is halted early (the *pace check*): every 10,000
+attempts, one that advanced less than 5e-8 s per attempt over them, and at that pace cannot
+reach ``t_final`` within its remaining attempts, is flagged ``stalled`` instead of being
+carried to ``max_steps`` (which, in a batch, holds every trajectory of the batch). Measured
+where this happens: the torque-limited loop, where one joint's torque is clipped and the
+other's is not, becomes stiff (the clipped joint's velocity drives the other joint's torque
+through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5e-10 s), or its
+step size collapses where joints enter and leave the limit (docs/model.md §6). Two scipy
+methods fail on the same trajectories.
+
+A trajectory is flagged ``inaccurate`` when it stalled, used up ``max_steps`` before
+``t_final``, or had to accept a step at the floor ``h_min`` with its error norm above 1.
 """
 from __future__ import annotations
 
@@ -80,14 +96,18 @@ class Tolerances:
 @pytree_dataclass
 class StepStatistics:
     """Per trajectory: accepted, rejected: () step counts; max_error_norm: () the largest
-    error norm of an accepted step; min_step: () the smallest accepted step (s); inaccurate:
-    () bool, max_steps used up or a step forced at h_min."""
+    error norm of an accepted step; min_step: () the smallest accepted step (s); stalled: ()
+    bool, halted by the pace check; inaccurate: () bool, stalled, max_steps used up, or a step
+    forced at h_min; decisions: ``(h, accept)`` of every attempt, (max_steps,) each, from the
+    differentiable loop only (None otherwise)."""
 
     accepted: jax.Array
     rejected: jax.Array
     max_error_norm: jax.Array
     min_step: jax.Array
+    stalled: jax.Array
     inaccurate: jax.Array
+    decisions: tuple | None = None
 
 
 def _axpy(base, terms):
@@ -140,38 +160,74 @@ def error_norm(error, y0, y1, tol: Tolerances):
     return jnp.sqrt(total / count)
 
 
+#: the pace check: every ``_PACE_WINDOW`` attempts, a trajectory that advanced less than
+#: ``_STALL_PACE`` seconds per attempt over the window, and at that pace cannot reach t_final
+#: within its remaining attempts, halts, flagged ``stalled``. At 5e-8 s per attempt one second
+#: of simulated time takes twice the default budget. Transient stiffness passes: two
+#: torque-limited accuracy cases crawl for ~40,000 attempts at ~2.3e-7 s each (with shorter
+#: dips below 1e-7) and then finish (116,000 and 136,000 attempts in all); the stalled cases
+#: run at 5e-10 to 2.3e-8 s per attempt (tests/accuracy_cases.py, measured). A heuristic,
+#: set on those cases: a window of 2000 attempts and 1e-7 s halted one that would finish.
+_PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
+
+
 def make_adaptive_simulator(t_final: float, save_every: float,
                             metric_config: MetricConfig = MetricConfig(),
                             tolerances: Tolerances = Tolerances(), *, save: bool = False,
-                            differentiable: bool = False):
+                            differentiable: bool = False, replay: bool = False):
     """A pure ``run(system, scenario) -> Rollout`` integrated with error control (module
-    docstring). The Rollout's ``steps`` holds the :class:`StepStatistics`."""
+    docstring). The Rollout's ``steps`` holds the :class:`StepStatistics`.
+
+    ``differentiable``: the scan over ``max_steps`` attempts; its StepStatistics also hold the
+    ``decisions`` taken, ``(h, accept)`` per attempt. ``replay``: ``run(system, scenario,
+    decisions)`` takes exactly those steps instead of choosing them: the function whose
+    derivative the differentiable loop computes (the decisions held constant), so that a
+    finite difference can check it."""
     steady_start = metric_config.steady_start(t_final)
     n_samples = int(round(t_final / save_every)) + 1
     tol = tolerances
+    buffered = differentiable or replay     # samples in a buffer carried by the scan
 
-    def run(system: System, scenario: Scenario) -> Rollout:
+    def run(system: System, scenario: Scenario, replayed=None) -> Rollout:
+        if replay and replayed is None:
+            raise TypeError("a replaying simulator needs the decisions to replay")
         x0 = initial_state(system, scenario)
         dtype = scenario.q0.dtype
         f = lambda t, x: closed_loop_rhs(system, scenario, t, x)  # noqa: E731
-        _, out0 = f(jnp.zeros((), dtype), x0)
+        zero_t = jnp.zeros((), dtype)
         t_end = jnp.asarray(t_final, dtype)
         h_max = jnp.asarray(save_every, dtype)
         chart = system.controller.uses_surface_chart
+        # FSAL: the last stage of an accepted step is the first of the next, which holds when
+        # the next step is taken in the same coordinates. Without a torque limit the chart is
+        # the same for the whole run (gamma = 1/(1 + dM)), so the loop carries the chart state
+        # and leaves the chart only for the samples and the end. With a limit the chart
+        # follows the clipping at each step's start and the first stage is recomputed.
+        fsal = not (chart and system.torque_limited)
+        if chart and fsal:
+            rhs_run, y_start, leave_run = enter_chart(system, scenario, zero_t, x0)
+        else:
+            rhs_run, y_start, leave_run = f, x0, (lambda t1, y1: y1)
+        k_start, out0 = rhs_run(zero_t, y_start)
 
-        def attempt(carry):
-            t, x, h_prop, norm_prev, acc, stats, samples, k_next, tries = carry
+        def attempt(carry, decision=None):
+            (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
+             mark, halted) = carry
             h = jnp.minimum(jnp.minimum(h_prop, h_max), t_end - t)
-            if chart:
-                rhs, y, leave = enter_chart(system, scenario, t, x)
+            if decision is not None:
+                h = decision[0]
+            if fsal:
+                rhs, y, leave, k1, out_start = rhs_run, y_c, leave_run, k1_c, out_c
             else:
-                rhs, y, leave = f, x, (lambda t1, y1: y1)
-            k1, out_start = rhs(t, y)
+                rhs, y, leave = enter_chart(system, scenario, t, y_c)
+                k1, out_start = rhs(t, y)
             y1, err, ks, out_end = dopri5_step(rhs, t, y, h, k1)
             norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
             finite = jnp.isfinite(norm)
             at_floor = h <= tol.h_min
             accept = (finite & (norm <= 1.0)) | at_floor
+            if decision is not None:
+                accept = decision[1]
             # PI proposal after an accepted step; a plain shrink after a rejected one
             safe_norm = jnp.where(finite, jnp.maximum(norm, 1e-10), 1e10)
             grow = tol.safety * safe_norm ** (-tol.beta1) * norm_prev ** tol.beta2
@@ -180,58 +236,98 @@ def make_adaptive_simulator(t_final: float, save_every: float,
                               tol.factor_min, tol.factor_max)
             h_next = jnp.maximum(h * factor, tol.h_min)
             t1 = t + h
-            x1 = leave(t1, y1)
             new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
-                                              out_start, out_end, x1)
+                                              out_start, out_end, y1)
             new_stats = StepStatistics(
                 accepted=stats.accepted + 1, rejected=stats.rejected,
                 max_error_norm=jnp.maximum(stats.max_error_norm, jnp.where(finite, norm,
                                                                            jnp.inf)),
                 min_step=jnp.minimum(stats.min_step, h),
+                stalled=stats.stalled,
                 inaccurate=stats.inaccurate | (at_floor & ~(finite & (norm <= 1.0))))
-            active = t < t_end
+            active = (t < t_end) & ~halted
             take = active & accept
             new_samples, new_k = samples, k_next
             if save:
-                # at most one sample per accepted step (h <= save_every): one entry of the
-                # buffer is written (not a select over the whole buffer each attempt)
+                # at most one sample per accepted step (h <= save_every), from its dense output
                 ts = k_next.astype(dtype) * save_every
                 write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
-                idx = jnp.minimum(k_next, n_samples - 1)
                 out_s = rhs(ts, dense_output(y, y1, ks, h, jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
-                new_samples = jax.tree_util.tree_map(
-                    lambda buf, v: buf.at[idx].set(jnp.where(write, v, buf[idx])), samples,
-                    out_s)
+                if buffered:
+                    # one entry of the buffer is written (not a select over all of it)
+                    idx = jnp.minimum(k_next, n_samples - 1)
+                    new_samples = jax.tree_util.tree_map(
+                        lambda buf, v: buf.at[idx].set(jnp.where(write, v, buf[idx])),
+                        samples, out_s)
+                else:
+                    new_samples = tree_select(write, out_s, samples)
                 new_k = k_next + write.astype(k_next.dtype)
             t_out = jnp.where(take, jnp.where(t_end - t1 <= 1e-12 * t_final, t_end, t1), t)
-            return (t_out, tree_select(take, x1, x), jnp.where(active, h_next, h_prop),
+            y_next = y1 if fsal else leave(t1, y1)
+            # the pace check (module docstring): at the end of each window of attempts
+            t_mark, tries_mark = mark
+            tries1 = tries + active.astype(tries.dtype)
+            window_done = active & (tries1 - tries_mark >= _PACE_WINDOW)
+            pace = (t_out - t_mark) / (tries1 - tries_mark).astype(dtype)
+            stall = window_done & (pace < _STALL_PACE) & (
+                (t_end - t_out) > pace * (tol.max_steps - tries1).astype(dtype))
+            mark = (jnp.where(window_done, t_out, t_mark),
+                    jnp.where(window_done, tries1, tries_mark))
+            stats_out = tree_select(take, new_stats, stats.replace(
+                rejected=stats.rejected + (active & ~accept).astype(stats.rejected.dtype)))
+            stats_out = stats_out.replace(stalled=stats_out.stalled | stall,
+                                          inaccurate=stats_out.inaccurate | stall)
+            carry_out = (t_out, tree_select(take, y_next, y_c),
+                    tree_select(take, ks[6], k1_c) if fsal else k1_c,
+                    tree_select(take, out_end, out_c) if fsal else out_c,
+                    jnp.where(active, h_next, h_prop),
                     jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
-                    tree_select(take, new_acc, acc), tree_select(take, new_stats, stats.replace(
-                        rejected=stats.rejected + (active & ~accept).astype(
-                            stats.rejected.dtype))),
-                    new_samples, new_k,
-                    tries + active.astype(tries.dtype))
+                    tree_select(take, new_acc, acc), stats_out, new_samples, new_k, tries1,
+                    mark, halted | stall)
+            return carry_out, (h, accept)
 
         zero_i = jnp.zeros((), jnp.int32)
         stats0 = StepStatistics(accepted=zero_i, rejected=zero_i,
                                 max_error_norm=jnp.zeros((), dtype),
                                 min_step=jnp.asarray(jnp.inf, dtype),
-                                inaccurate=jnp.asarray(False))
+                                stalled=jnp.asarray(False), inaccurate=jnp.asarray(False))
         samples0 = None
-        if save:
+        if save and buffered:
+            # NaN where no step reached a sample (a halted or budget-exhausted trajectory)
             samples0 = jax.tree_util.tree_map(
-                lambda a: jnp.broadcast_to(a, (n_samples,) + a.shape).astype(a.dtype), out0)
-        carry = (jnp.zeros((), dtype), x0, jnp.asarray(tol.h_first, dtype),
+                lambda a: jnp.full((n_samples,) + a.shape, jnp.nan, a.dtype).at[0].set(a), out0)
+        elif save:
+            samples0 = out0            # the slot of the sample being waited for
+        # without FSAL the carried first stage is unused (recomputed in each attempt's chart)
+        carry = (zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
                  jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                 jnp.asarray(1, jnp.int32), zero_i)
-        if differentiable:
+                 jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
+        decisions = None
+        going = lambda c: (c[0] < t_end) & ~c[12] & (c[10] < tol.max_steps)  # noqa: E731
+        if differentiable or replay:
             body = jax.checkpoint(attempt)
-            carry, _ = jax.lax.scan(lambda c, _: (body(c), None), carry, None,
-                                    length=tol.max_steps)
+            carry, decisions = jax.lax.scan(body, carry, replayed, length=tol.max_steps)
+        elif save:
+            # one while loop per sample interval, the sample a scan output: under vmap a
+            # buffer written at a per-lane index inside one while loop is copied at every
+            # attempt (measured: 25x slower over 8 s, growing with t_final)
+            def interval(c, k):
+                c = jax.lax.while_loop(lambda c: going(c) & (c[9] <= k), lambda c: attempt(c)[0],
+                                       c)
+                sample = jax.tree_util.tree_map(
+                    lambda v: jnp.where(c[9] > k, v, jnp.nan).astype(v.dtype), c[8])
+                return c, sample
+            carry, later = jax.lax.scan(interval, carry,
+                                        jnp.arange(1, n_samples, dtype=jnp.int32))
+            carry = jax.lax.while_loop(going, lambda c: attempt(c)[0], carry)   # any rest
+            samples = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                             out0, later)
         else:
-            carry = jax.lax.while_loop(
-                lambda c: (c[0] < t_end) & (c[8] < tol.max_steps), attempt, carry)
-        t, x, _, _, acc, stats, samples, _, _ = carry
+            carry = jax.lax.while_loop(going, lambda c: attempt(c)[0], carry)
+        if save and buffered:
+            samples = carry[8]
+        t, y, _, _, _, _, acc, stats, _, _, _, _, _ = carry
+        x = leave_run(t, y) if fsal else y
         stats = stats.replace(inaccurate=stats.inaccurate | (t < t_end))
         _, out_final = f(t, x)
         acc = acc.replace(finite=acc.finite & jnp.all(jnp.isfinite(out_final.q))
@@ -241,6 +337,8 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         if save:
             times = jnp.arange(n_samples, dtype=dtype) * save_every
             trajectory = Trajectory(t=times, outputs=samples)
+        if differentiable and not replay:
+            stats = stats.replace(decisions=decisions)
         return Rollout(metrics=metrics, final_state=x, trajectory=trajectory, steps=stats)
 
     return run

@@ -26,20 +26,25 @@ SIGNALS = tuple(f.name for f in dataclasses.fields(Outputs))
 
 @dataclasses.dataclass
 class RunResult:
-    """One finished run: its setup, in-loop metrics (numpy, per joint) and, if saved, the
-    sampled signals ``trajectory`` (dict of numpy arrays, ``t`` (N,) and each signal (N, n))."""
+    """One finished run: its setup, in-loop metrics (numpy, per joint), if saved the sampled
+    signals ``trajectory`` (dict of numpy arrays, ``t`` (N,) and each signal (N, n)), and
+    under error control how it was integrated (``steps``: accepted, rejected, stalled,
+    inaccurate; None on the fixed grid)."""
 
     name: str
     setup: Setup
     metrics: dict
     trajectory: dict | None
+    steps: dict | None = None
 
 
 def _group_key(setup: Setup):
     leaves, treedef = jax.tree_util.tree_flatten((setup.system, setup.scenario))
-    sim = setup.config["simulation"]   # the grid is built from these (TimeGrid has no ==)
-    grid = tuple(sim[k] for k in ("t_final", "dt", "dt_first", "growth", "save_every"))
-    return (treedef, tuple((x.shape, str(x.dtype)) for x in leaves), grid,
+    # the grid or the error control is built from the whole [simulation] table (method,
+    # tolerances, step budget included; TimeGrid has no ==)
+    sim = setup.config["simulation"]
+    integration = tuple((k, sim[k]) for k in sorted(sim))
+    return (treedef, tuple((x.shape, str(x.dtype)) for x in leaves), integration,
             setup.metric_config)
 
 
@@ -69,7 +74,11 @@ def _run_group(members, save, on_progress):
             traj = {"t": np.asarray(result.trajectory.t[b])}
             for key in SIGNALS:
                 traj[key] = np.asarray(getattr(result.trajectory.outputs, key)[b])
-        out.append(RunResult(name, setup, metrics, traj))
+        steps = None
+        if result.steps is not None:
+            steps = {k: np.asarray(getattr(result.steps, k)[b]).item()
+                     for k in ("accepted", "rejected", "stalled", "inaccurate")}
+        out.append(RunResult(name, setup, metrics, traj, steps))
     return out
 
 

@@ -154,10 +154,42 @@ def _hermite_square_integral(h, e0, de0, e1, de1):
     rates at both ends (order 4, where the trapezoidal rule is order 2)."""
     total = 0.0
     for x, w in zip(_GL_NODES, _GL_WEIGHTS):
-        e = ((2 * x**3 - 3 * x**2 + 1) * e0 + (x**3 - 2 * x**2 + x) * h * de0
-             + (-2 * x**3 + 3 * x**2) * e1 + (x**3 - x**2) * h * de1)
+        e, _ = _hermite(x, h, e0, de0, e1, de1)
         total = total + w * e**2
     return h * total
+
+
+def _hermite(x, h, e0, de0, e1, de1):
+    """The cubic Hermite interpolant of ``e`` at ``t0 + x h`` and its rate (d/dt)."""
+    p = ((2 * x**3 - 3 * x**2 + 1) * e0 + (x**3 - 2 * x**2 + x) * h * de0
+         + (-2 * x**3 + 3 * x**2) * e1 + (x**3 - x**2) * h * de1)
+    dp = ((6 * x**2 - 6 * x) * e0 + (3 * x**2 - 4 * x + 1) * h * de0
+          + (-6 * x**2 + 6 * x) * e1 + (3 * x**2 - 2 * x) * h * de1) / h
+    return p, dp
+
+
+def _hermite_crossing(t0, t1, out0, out1, level):
+    """Where ``|e|`` meets ``level`` inside ``[t0, t1]``, on the cubic Hermite interpolant of
+    ``e`` (values and rates at both ends, error O(h^4)): three Newton steps from the linear
+    interpolant's crossing, kept only where they bring ``|e|`` closer to ``level``."""
+    h = t1 - t0
+    safe_h = jnp.where(h > 0, h, 1.0)
+    a0, a1 = jnp.abs(out0.e), jnp.abs(out1.e)
+    span = a1 - a0
+    x = jnp.clip(jnp.where(span != 0, (level - a0) / jnp.where(span != 0, span, 1.0), 1.0),
+                 0.0, 1.0)
+    args = (safe_h, out0.e, out0.de, out1.e, out1.de)
+    p, _ = _hermite(x, *args)
+    best, miss = x, jnp.abs(jnp.abs(p) - level)
+    for _ in range(3):
+        p, dp = _hermite(x, *args)
+        slope = jnp.sign(p) * dp * safe_h
+        x = jnp.clip(x - (jnp.abs(p) - level) / jnp.where(slope != 0, slope, 1.0), 0.0, 1.0)
+        p, _ = _hermite(x, *args)
+        closer = jnp.abs(jnp.abs(p) - level) < miss
+        best, miss = jnp.where(closer, x, best), jnp.where(closer, jnp.abs(jnp.abs(p) - level),
+                                                             miss)
+    return t0 + h * best
 
 
 def metrics_update_interval(cfg: MetricConfig, steady_start, acc: MetricAccumulator, t0, t1,
@@ -165,8 +197,10 @@ def metrics_update_interval(cfg: MetricConfig, steady_start, acc: MetricAccumula
     """Fold the interval ``[t0, t1]`` of a variable step, with the signals ``out0`` at its
     start and ``out1`` at its end, into the accumulator: the ISE from the cubic Hermite
     interpolant of ``e`` (values and rates at both ends), the other integrals by the
-    trapezoidal rule, event times where the linear interpolant of ``|e|`` (``|S|``) crosses
-    its band."""
+    trapezoidal rule; the error's events (rise, settling, convergence) where the Hermite
+    interpolant of ``|e|`` crosses its band, the reaching time where the linear interpolant
+    of ``|S|`` does (S's rate is not among the signals; the steps near the surface are short,
+    and the reaching time is measured against the exact integral of (9) to 1e-4 s)."""
     h = t1 - t0
     e0, e1 = jnp.abs(out0.e), jnp.abs(out1.e)
     tau0, tau1 = jnp.abs(out0.tau), jnp.abs(out1.tau)
@@ -179,10 +213,11 @@ def metrics_update_interval(cfg: MetricConfig, steady_start, acc: MetricAccumula
     def last_exit(previous, band):
         # still outside at t1: t1; left the band inside the interval: the crossing
         return jnp.where(e1 > band, t1,
-                         jnp.where(e0 > band, _crossing(t0, t1, e0, e1, band), previous))
+                         jnp.where(e0 > band, _hermite_crossing(t0, t1, out0, out1, band),
+                                   previous))
 
-    def first_entry(previous, a0, a1, level):
-        entered = jnp.where(a0 <= level, t0, _crossing(t0, t1, a0, a1, level))
+    def first_entry(previous, a0, a1, level, crossing):
+        entered = jnp.where(a0 <= level, t0, crossing)
         return jnp.where(jnp.isinf(previous) & ((a0 <= level) | (a1 <= level)), entered,
                          previous)
 
@@ -199,10 +234,13 @@ def metrics_update_interval(cfg: MetricConfig, steady_start, acc: MetricAccumula
         peak_torque=jnp.maximum(acc.peak_torque, jnp.maximum(tau0, tau1)),
         torque_variation=acc.torque_variation + jnp.abs(out1.tau - out0.tau),
         previous_torque=out1.tau,
-        rise_time=first_entry(acc.rise_time, e0, e1, rise_level),
+        rise_time=first_entry(acc.rise_time, e0, e1, rise_level,
+                              _hermite_crossing(t0, t1, out0, out1, rise_level)),
         settling_time=last_exit(acc.settling_time, settle_band),
         reaching_time=first_entry(acc.reaching_time, jnp.abs(out0.S), jnp.abs(out1.S),
-                                  cfg.reaching_band),
+                                  cfg.reaching_band,
+                                  _crossing(t0, t1, jnp.abs(out0.S), jnp.abs(out1.S),
+                                            cfg.reaching_band)),
         convergence_time=last_exit(acc.convergence_time, cfg.convergence_band),
         finite=acc.finite & _all_finite((out1, state)),
     )

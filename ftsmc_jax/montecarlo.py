@@ -176,7 +176,7 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
 
 # ----------------------------------------------------------------------------- size check
 #: columns of an error-controlled study (``simulation.method`` other than rk4)
-STEP_FIELDS = ("accepted_steps", "rejected_steps", "max_error_norm", "inaccurate")
+STEP_FIELDS = ("accepted_steps", "rejected_steps", "max_error_norm", "stalled", "inaccurate")
 
 
 def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
@@ -293,7 +293,8 @@ class StudyRunner:
             out[name] = np.asarray(getattr(metrics, name))[lo:hi]
         if steps is not None:   # error control: how each trajectory was integrated
             for name, value in zip(STEP_FIELDS, (steps.accepted, steps.rejected,
-                                                 steps.max_error_norm, steps.inaccurate)):
+                                                 steps.max_error_norm, steps.stalled,
+                                                 steps.inaccurate)):
                 out[name] = np.asarray(value)[lo:hi]
         return out
 
@@ -394,7 +395,8 @@ class StudyRunner:
             row += [repr(float(x)) for m in METRIC_NAMES for x in data[m][i]]
             if adaptive:
                 row += [str(int(data["accepted_steps"][i])), str(int(data["rejected_steps"][i])),
-                        repr(float(data["max_error_norm"][i])), str(int(data["inaccurate"][i]))]
+                        repr(float(data["max_error_norm"][i])), str(int(data["stalled"][i])),
+                        str(int(data["inaccurate"][i]))]
             row += [str(int(data["diverged"][i])), str(int(failed[i]))]
             lines.append(",".join(row))
         return "\n".join(lines) + "\n"
@@ -447,7 +449,9 @@ class StudyRunner:
                 "accepted_steps": describe(data["accepted_steps"].astype(float)),
                 "rejected_steps": describe(data["rejected_steps"].astype(float)),
                 "max_error_norm": float(np.max(data["max_error_norm"])),
-                "inaccurate": {"definition": "max_steps used up, or a step forced at the "
+                "stalled": int(data["stalled"].sum()),
+                "inaccurate": {"definition": "the step size collapsed (stalled: halted by the "
+                               "pace check), max_steps used up, or a step forced at the "
                                "smallest step size; counted neither as settled nor as failed",
                                "count": ki, "rate": ki / self.n,
                                "ci95": list(wilson_interval(ki, self.n))}}

@@ -43,6 +43,22 @@ def _check_steps(cfg):
 FLOAT32_RTOL = 1e-6
 
 
+#: the default relative tolerance: float64 at the tolerance that meets 1e-5 rad on the
+#: accuracy cases (BENCHMARKS.md, error control); float32 at what it resolves
+DEFAULT_RTOL = {"float64": 1e-10, "float32": 1e-5}
+
+
+def _default_rtol(sim):
+    return DEFAULT_RTOL.get(sim.get("precision"), DEFAULT_RTOL["float64"])
+
+
+def _default_atol(sim):
+    """rtol / 100 (of the explicit rtol where one is given), as the decimal it reads as."""
+    rtol = sim.get("rtol")
+    rtol = _default_rtol(sim) if rtol in (None, DERIVED) else float(rtol)
+    return float(f"{rtol / 100:.12g}")
+
+
 def _check_tolerance(cfg):
     sim = cfg["simulation"]
     if (sim["method"] != "rk4" and sim["precision"] == "float32"
@@ -138,12 +154,17 @@ SIMULATION = Section("simulation", (
     Key("growth", 1.02, rule=ABOVE_ONE, help="ratio of successive graded steps"),
     Key("save_every", 1e-3, rule=POSITIVE, unit="s"),
     Key("precision", "float64", CHOICE, choices=("float64", "float32")),
-    Key("method", "rk4", CHOICE, choices=("rk4", "dopri5"),
-        help="rk4: the graded fixed grid; dopri5: error-controlled Dormand-Prince 5(4), its "
-        "first step dt_first"),
-    Key("rtol", 1e-8, rule=POSITIVE, help="dopri5: relative tolerance of the error norm"),
-    Key("atol", 1e-10, rule=POSITIVE, help="dopri5: absolute tolerance of the error norm"),
-    Key("max_steps", 200_000, INTEGER, minimum=1,
+    Key("method", "dopri5", CHOICE, choices=("dopri5", "rk4"),
+        help="dopri5: error-controlled Dormand-Prince 5(4), its first step dt_first, "
+        "trajectories flagged where inaccurate; rk4: the graded fixed grid (no error "
+        "estimate; the default of `fixed-time` and `tune`, docs/model.md §6)"),
+    Key("rtol", DERIVED, rule=POSITIVE, derive=_default_rtol,
+        derived_text="1e-10; float32: 1e-5",
+        help="dopri5: relative tolerance of the error norm (docs/model.md §6)"),
+    Key("atol", DERIVED, rule=POSITIVE, derive=_default_atol,
+        derived_text="rtol/100",
+        help="dopri5: absolute tolerance of the error norm"),
+    Key("max_steps", 10_000_000, INTEGER, minimum=1,
         help="dopri5: step attempts per trajectory (beyond: flagged inaccurate)"),
 ), help="the time grid and the integrator",
     checks=(_check_steps, _check_grid, _check_sample_size, _check_tolerance))

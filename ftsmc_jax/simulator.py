@@ -15,6 +15,13 @@ def is_adaptive(setup: Setup) -> bool:
     return setup.config["simulation"]["method"] != "rk4"
 
 
+def describe_integration(sim: dict) -> str:
+    """The ``[simulation]`` table's integration in a few words, for logs and reports."""
+    if sim["method"] == "rk4":
+        return f"rk4, dt = {sim['dt']:g} s"
+    return f"{sim['method']}, rtol = {sim['rtol']:g}, atol = {sim['atol']:g}"
+
+
 def simulator(setup: Setup, *, save: bool = False, checkpoint: bool = False, progress=None,
               progress_updates: int = 50, metric_config=None):
     """``run(system, scenario) -> Rollout`` for ``setup``'s grid or tolerances.

@@ -25,10 +25,11 @@ class ConfigSource:
     config: str | None = None
     overrides: tuple[str, ...] = ()
 
-    def resolve(self, values: dict | None = None) -> dict:
+    def resolve(self, values: dict | None = None, base: dict | None = None) -> dict:
         """The resolved configuration with the study's own typed ``values``
-        (``{"simulation.t_final": 2.0}``) applied last."""
-        return resolve_config(self.config, self.overrides, values=values)
+        (``{"simulation.t_final": 2.0}``) applied last, and the study's own defaults
+        ``base`` (``{"simulation": {"method": "rk4"}}``) under the file and overrides."""
+        return resolve_config(self.config, self.overrides, base=base, values=values)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

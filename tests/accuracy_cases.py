@@ -162,7 +162,10 @@ def random_cases(seed: int = CASE_SEED) -> list[Case]:
         if 8 <= i < 16:
             g = [(k, tuple(float(x) for x in np.asarray(PAPER[k]) * rng.uniform(0.5, 2.0, 2)))
                  for k in GAIN_KEYS]
-            g += [("alpha1", float(rng.uniform(0.55, 0.9))),
+            # alpha1 >= 0.75: below ~0.65 the |e|^(alpha1 - 1) of (10) stalls every scipy
+            # method on the reference loop (measured: DOP853, Radau, LSODA), so no reference
+            # could judge the case; the simulator itself runs them (its surface chart)
+            g += [("alpha1", float(rng.uniform(0.75, 0.9))),
                   ("beta1", float(rng.uniform(1.1, 1.5))),
                   ("alpha2", float(rng.uniform(0.55, 0.9))),
                   ("beta2", float(rng.uniform(3.0, 6.0)))]

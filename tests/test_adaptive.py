@@ -44,8 +44,10 @@ def test_reaching_time_equals_the_exact_integral_of_the_reaching_law():
     steps, equals the exact integral of (9) from the run's own S(0) within 1e-4 s."""
     from ftsmc_experiments.fixed_time import FixedTimeSpec, fixed_time_study
 
+    # rtol 1e-8: on the ideal plant the loop ends on the non-Lipschitz point e = S = 0, where
+    # the default 1e-10 takes ~3e5 steps per simulated second (docs/model.md §6)
     spec = FixedTimeSpec(n=8, e0_max=3.0, t_final=1.0, controllers=("ftsmc",),
-                         overrides=tuple(DOPRI5))
+                         overrides=tuple(DOPRI5 + ["simulation.rtol=1e-8"]))
     result = fixed_time_study(spec, log=lambda s: None)
     run = result["runs"]["ftsmc/ideal"]
     assert run["diverged"] == 0 and run["never_reached"] == 0
@@ -54,29 +56,48 @@ def test_reaching_time_equals_the_exact_integral_of_the_reaching_law():
 
 @pytest.mark.slow
 def test_gradients_through_the_adaptive_loop_match_central_differences():
-    """d ISE / d (k1..k5, alpha, beta) over 0.1 s through the checkpointed scan over step
-    attempts (step-size decisions held constant): finite, and equal to central differences
-    of the forward loop to 1e-4 relative (in the gradient's norm). The forward loop's steps
-    move with the gains, which puts noise of the order of the tolerance into a difference
-    quotient: at rtol 1e-10 it is far below 1e-4 for a 1e-5 relative step (at the default
-    1e-7 it is not)."""
-    setup = build_setup(resolve_config(overrides=DOPRI5 + [
-        "simulation.t_final=0.1", "simulation.max_steps=6000", "simulation.rtol=1e-10",
-        "simulation.atol=1e-12"]))
+    """d ISE / d (k1..k5, alpha, beta) over 0.5 s from the paper's start, through the
+    checkpointed scan over step attempts at the default tolerance: finite, and equal to
+    central differences to 1e-4 relative (in the gradient's norm).
+
+    The step-size decisions are held constant (stop_gradient on the error norm: the gradient
+    of the solution on the step sequence taken). The finite differences are therefore taken
+    on the same function: the loop replaying the recorded decisions. (Against the forward
+    loop, whose steps move with the gains, they differ by ~1e-4: the gradient on one step
+    sequence differs from that on another by that much at rtol 1e-10; measured.)"""
+    from ftsmc_jax.adaptive import make_adaptive_simulator, tolerances_from_config
+
+    base = build_setup(resolve_config(overrides=["simulation.t_final=0.5"]))
+    attempts = jax.jit(simulator(base))(base.system, base.scenario).steps
+    budget = int(attempts.accepted + attempts.rejected) + 50     # the scan's length
+    setup = build_setup(resolve_config(overrides=[
+        "simulation.t_final=0.5", f"simulation.max_steps={budget}"]))
     theta0, unravel = ravel_pytree(setup.system.gains)
+    sim = setup.config["simulation"]
+    args = (0.5, sim["save_every"], setup.metric_config, tolerances_from_config(setup.config))
+    recording = make_adaptive_simulator(*args, differentiable=True)
+    replaying = make_adaptive_simulator(*args, replay=True)
 
-    def cost(theta, differentiable):
-        run = simulator(setup, checkpoint=differentiable)
-        return jnp.sum(run(setup.system.with_gains(unravel(theta)), setup.scenario).metrics.ise)
+    def ise(theta):
+        r = recording(setup.system.with_gains(unravel(theta)), setup.scenario)
+        return jnp.sum(r.metrics.ise), r.steps.decisions
 
-    grad = np.asarray(jax.jit(jax.grad(lambda th: cost(th, True)))(theta0))
+    (_, decisions), grad = jax.jit(jax.value_and_grad(ise, has_aux=True))(theta0)
+    grad = np.asarray(grad)
     assert grad.shape == (14,) and np.all(np.isfinite(grad))
-    forward = jax.jit(lambda th: cost(th, False))
-    eps = 1e-5 * np.maximum(1.0, np.abs(np.asarray(theta0)))
-    fd = np.array([(float(forward(theta0.at[i].add(eps[i])))
-                    - float(forward(theta0.at[i].add(-eps[i])))) / (2 * eps[i])
+    replayed = jax.jit(lambda th: jnp.sum(replaying(
+        setup.system.with_gains(unravel(th)), setup.scenario, decisions).metrics.ise))
+    assert float(replayed(theta0)) == pytest.approx(float(ise(theta0)[0]), rel=1e-14)
+    # a 1e-6 relative step: on a fixed step sequence the ISE is only piecewise smooth in the
+    # gains (a stage's error component that crosses zero as a gain moves puts the kink of
+    # |e|^a1 into it); 1e-3..1e-5 steps straddle such kinks (measured: 2e-4 off at 0.1 s)
+    eps = 1e-6 * np.maximum(1.0, np.abs(np.asarray(theta0)))
+    fd = np.array([(float(replayed(theta0.at[i].add(eps[i])))
+                    - float(replayed(theta0.at[i].add(-eps[i])))) / (2 * eps[i])
                    for i in range(14)])
-    assert np.linalg.norm(grad - fd) <= 1e-4 * np.linalg.norm(fd), (grad, fd)
+    rel = np.linalg.norm(grad - fd) / np.linalg.norm(fd)
+    print(f"\n0.5 s, {budget} attempts: |grad - fd| / |fd| = {rel:.1e}")
+    assert rel <= 1e-4, (grad, fd)
 
 
 def test_tightening_the_tolerance_converges_to_the_same_solution():
@@ -139,3 +160,64 @@ def test_float32_runs_at_a_tolerance_it_can_resolve():
         assert not bool(r.steps.inaccurate) and not bool(r.metrics.diverged)
         q[precision] = np.asarray(r.final_state.q, float)
     np.testing.assert_allclose(q["float32"], q["float64"], atol=1e-3)
+
+
+def test_event_times_between_steps_have_the_order_of_the_hermite_interpolant():
+    """|e| = cos(t) leaves the band 0.3 inside one step [t0, t0 + h]: the located time's error
+    falls as h^4 (the cubic Hermite interpolant of e), where the linear one's falls as h^2."""
+    from types import SimpleNamespace
+
+    from ftsmc_jax.metrics import _crossing, _hermite_crossing
+
+    exact = float(np.arccos(0.3))
+    herm, lin = [], []
+    for h in (0.4, 0.2, 0.1):
+        t0 = exact - 0.37 * h
+        at = lambda t: SimpleNamespace(e=jnp.cos(t), de=-jnp.sin(t))   # noqa: E731
+        herm.append(abs(float(_hermite_crossing(t0, t0 + h, at(t0), at(t0 + h), 0.3)) - exact))
+        lin.append(abs(float(_crossing(t0, t0 + h, np.cos(t0), np.cos(t0 + h), 0.3)) - exact))
+    assert all(3.5 < np.log2(a / b) < 4.8 for a, b in zip(herm, herm[1:])), herm
+    assert all(1.5 < np.log2(a / b) < 2.5 for a, b in zip(lin, lin[1:])), lin
+    assert herm[-1] < lin[-1] / 100
+
+
+def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
+    """A torque-limited start whose loop turns stiff (one joint clipped, the other not: the
+    step size falls to ~5e-10 s): the pace check halts it within a few windows of attempts,
+    flagged stalled and inaccurate, its samples after the halt NaN; a gentle start of the
+    same structure is not flagged."""
+    over = DOPRI5 + ["simulation.t_final=0.05", "controller.torque_limit=50.0",
+                     "disturbance.amplitude=4.14", "plant.mass_error=-0.28",
+                     "plant.coriolis_error=0.023", "plant.gravity_error=-0.29"]
+    stiff = build_setup(resolve_config(overrides=over + [
+        "initial.q=[0.895, -0.626]", "initial.dq=[-0.924, 0.131]"]))
+    gentle = build_setup(resolve_config(overrides=over + [
+        "initial.q=[0.05, 0.2]", "initial.dq=[0.07, 0.0]"]))
+    run = jax.jit(simulator(stiff, save=True))
+    r = run(stiff.system, stiff.scenario)
+    attempts = int(r.steps.accepted + r.steps.rejected)
+    assert bool(r.steps.stalled) and bool(r.steps.inaccurate), attempts
+    assert attempts <= 30_000        # halted, not carried to max_steps (1e7)
+    q = np.asarray(r.trajectory.outputs.q)
+    assert np.isnan(q[-1]).all() and np.isfinite(q[0]).all()
+    g = run(gentle.system, gentle.scenario)
+    assert not bool(g.steps.stalled) and not bool(g.steps.inaccurate)
+    assert np.isfinite(np.asarray(g.trajectory.outputs.q)).all()
+
+
+def test_each_command_gets_the_integration_its_measurements_chose():
+    """simulate, reproduce and montecarlo: error control at rtol 1e-10 (float32 1e-5);
+    fixed-time and tune: the fixed grid, unless the configuration names the method."""
+    from ftsmc_experiments.fixed_time import FixedTimeSpec
+    from ftsmc_jax.montecarlo import MonteCarloSpec
+    from ftsmc_tuning.study import TuneSpec, resolved_config
+
+    sim = resolve_config()["simulation"]
+    assert (sim["method"], sim["rtol"], sim["atol"]) == ("dopri5", 1e-10, 1e-12)
+    assert resolve_config(overrides=["simulation.precision=float32"])["simulation"]["rtol"] == 1e-5
+    assert MonteCarloSpec(n=4).resolve()["simulation"]["method"] == "dopri5"
+    assert FixedTimeSpec().resolve()["simulation"]["method"] == "rk4"
+    assert resolved_config(TuneSpec())["simulation"]["method"] == "rk4"
+    chosen = ("simulation.method=dopri5",)
+    assert FixedTimeSpec(overrides=chosen).resolve()["simulation"]["method"] == "dopri5"
+    assert resolved_config(TuneSpec(overrides=chosen))["simulation"]["method"] == "dopri5"

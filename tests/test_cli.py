@@ -78,7 +78,8 @@ BAD = [
     # samples that cannot fit in memory (1e12 of them): refused before any work
     (["--set", "simulation.t_final=1e9"], "simulation.t_final"),
     (["--set", "simulation.method=euler"], "simulation.method"),
-    (["--set", "simulation.method=dopri5", "--set", "simulation.precision=float32"],
+    # float32 gets its own default tolerance (1e-5), but not an rtol it cannot resolve
+    (["--set", "simulation.precision=float32", "--set", "simulation.rtol=1e-10"],
      "simulation.rtol"),
     (["--set", "simulation.max_steps=0"], "simulation.max_steps"),
 ]

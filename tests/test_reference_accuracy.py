@@ -17,12 +17,8 @@ import pytest
 from accuracy_cases import (PRIMARY, TORQUE_LIMIT, Case, all_cases, reference_pair,
                             reference_solution, references_with_fallback)
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
-from ftsmc_jax.schema import SECTIONS
 
-try:    # the simulator the configuration asks for (fixed grid or error control)
-    from ftsmc_jax.simulator import simulator as configured_simulator
-except ImportError:           # before the adaptive stepper lands: the fixed grid only
-    configured_simulator = None
+from ftsmc_jax.simulator import simulator as configured_simulator
 
 #: the accuracy target at the adaptive stepper's default tolerance (rad, max over 2 s)
 TARGET = 1e-5
@@ -30,15 +26,9 @@ TARGET = 1e-5
 REFERENCE_AGREEMENT = 1e-7
 
 
-def has_adaptive_stepper() -> bool:
-    return "method" in SECTIONS["simulation"].defaults()
-
-
 def make_run(setup):
     """``run(system, scenario)`` for ``setup`` (its ``simulation.method``), saving samples."""
-    if configured_simulator is not None:
-        return configured_simulator(setup, save=True)
-    return make_simulator(setup.grid, setup.metric_config, save=True)
+    return configured_simulator(setup, save=True)
 
 
 def inaccurate_flags(result, count):
@@ -81,51 +71,120 @@ def _references():
     return {c.name: reference_pair(c, res) for c in all_cases()}
 
 
+#: the share of cases that must have a two-method reference for the checks to mean anything
+JUDGED_SHARE = 2 / 3
+
+
+def _gaps():
+    return {name: (None if p is None else (p[0], p[2], float(np.abs(p[1] - p[3]).max())))
+            for name, p in _references().items()}
+
+
 @pytest.mark.slow
 @pytest.mark.reference
 def test_scipy_references_agree_across_methods():
-    """Two independent scipy methods solve every case and agree to 1e-7 rad (>= 10x below the
-    1e-5 target), so the references can judge the simulator."""
-    refs = _references()
-    gaps = {name: (None if p is None else (p[0], p[2], float(np.abs(p[1] - p[3]).max())))
-            for name, p in refs.items()}
+    """Where two independent scipy methods solve a case they agree to 1e-7 rad (>= 10x below
+    the 1e-5 target), so the references can judge the simulator; at least 2/3 of the cases
+    have such a pair."""
+    gaps = _gaps()
     print("\nmax |q_a - q_b| over 2 s: " + ", ".join(
         f"{k} " + ("no pair" if v is None else f"{v[0]}/{v[1]} {v[2]:.1e}")
         for k, v in gaps.items()))
     missing = [k for k, v in gaps.items() if v is None]
     bad = {k: v for k, v in gaps.items() if v is not None and not v[2] <= REFERENCE_AGREEMENT}
-    assert not missing, f"fewer than two scipy methods solve: {missing}"
+    assert len(missing) <= len(gaps) * (1 - JUDGED_SHARE), f"too few references: {missing}"
     assert not bad, f"scipy references disagree by more than {REFERENCE_AGREEMENT}: {bad}"
 
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met yet: the sensitive case is off by 1.4e-4 rad "
-                   "at the default rtol 1e-8 and not flagged (BENCHMARKS.md, error control)")
-def test_adaptive_default_tolerance_within_target_or_flagged():
-    """``simulation.method = "dopri5"`` at its default tolerance: on every case max |q - q_ref|
-    over 2 s <= 1e-5 rad, or the run is flagged ``inaccurate`` (never silently off)."""
-    if not has_adaptive_stepper():
-        pytest.skip("simulation.method does not exist")
-    cases = all_cases()
+@pytest.mark.xfail(strict=True, reason="not met: 7 of 26 cases have no two-method scipy "
+                   "reference (01: Radau and LSODA fail; 13, 15: the |e|^(a1-1) term stops "
+                   "DOP853 and Radau; 16, 17, 19, 21: the torque-limited loop turns stiff, "
+                   "DOP853 crawls and Radau runs past its time; BENCHMARKS.md, error control)")
+def test_every_case_has_a_two_method_reference():
+    missing = [k for k, v in _gaps().items() if v is None]
+    assert not missing, missing
+
+
+def _judged(cases):
+    """The reference of each case whose two scipy methods agree (None: the case is unjudged;
+    test_scipy_references_agree_across_methods names it)."""
     refs = _references()
-    q, flags = simulate(cases, extra=['simulation.method="dopri5"'])
-    rows, bad = [], []
-    unjudged = []
-    for c, qc, flagged in zip(cases, q, flags):
+    out = {}
+    for c in cases:
         pair = refs[c.name]
-        if pair is None or not np.abs(pair[1] - pair[3]).max() <= REFERENCE_AGREEMENT:
-            unjudged.append(c.name)       # test_scipy_references_agree_across_methods fails
-            rows.append(f"{c.name} (no reference){' (inaccurate)' if flagged else ''}")
-            continue
-        ref = pair[1]
-        err = float(np.abs(qc - ref).max())
-        rows.append(f"{c.name} {err:.1e}{' (inaccurate)' if flagged else ''}")
-        if not (err <= TARGET or flagged):
-            bad.append((c.name, err))
-    print("\ndopri5 default: max |q - q_ref| over 2 s: " + ", ".join(rows))
-    assert len(unjudged) < len(cases) // 2, f"too few cases with a reference: {unjudged}"
+        ok = pair is not None and np.abs(pair[1] - pair[3]).max() <= REFERENCE_AGREEMENT
+        out[c.name] = pair[1] if ok else None
+    return out
+
+
+def _errors(cases, extra=()):
+    """{case name: (max |q - q_ref| over 2 s or None without a reference, inaccurate)}."""
+    refs = _judged(cases)
+    q, flags = simulate(cases, extra=extra)
+    return {c.name: (None if refs[c.name] is None else float(np.abs(qc - refs[c.name]).max()),
+                     flagged) for c, qc, flagged in zip(cases, q, flags)}
+
+
+@functools.lru_cache(maxsize=None)
+def _default_errors():
+    return _errors(all_cases())
+
+
+def _show(title, errors):
+    print(f"\n{title}: " + ", ".join(
+        f"{k} " + ("no reference" if e is None else f"{e:.1e}") + (" (inaccurate)" if f else "")
+        for k, (e, f) in errors.items()))
+
+
+@pytest.mark.slow
+@pytest.mark.reference
+def test_default_tolerance_within_target_or_flagged():
+    """The default integration (dopri5 at its default tolerance): on every judged case
+    max |q - q_ref| over 2 s <= 1e-5 rad, or the run is flagged ``inaccurate`` (never
+    silently off); at least 2/3 of the cases are judged."""
+    errors = _default_errors()
+    _show("default: max |q - q_ref| over 2 s", errors)
+    unjudged = [k for k, (e, _) in errors.items() if e is None]
+    bad = {k: e for k, (e, f) in errors.items() if e is not None and not (e <= TARGET or f)}
+    assert len(unjudged) <= len(errors) * (1 - JUDGED_SHARE), f"too few judged: {unjudged}"
     assert not bad, f"off by more than {TARGET} rad and not flagged inaccurate: {bad}"
+
+
+#: below this the error is at the rounding level of 2 s of float64 steps (measured: 1e-12 to
+#: 3e-12 on the smooth cases at any rtol <= 1e-10), where no tolerance can cut it further
+ROUNDING_FLOOR = 1e-11
+
+
+@pytest.mark.slow
+@pytest.mark.reference
+@pytest.mark.xfail(strict=True, reason="not met decade by decade: from rtol 1e-9 to the "
+                   "default the error falls less than 5x on cases 05, 07, 10 and 18 (it falls "
+                   "34x-730x over two decades on all but 18, which stays at ~1e-8 rad where a "
+                   "clipped torque switches from -50 to +50 N m; BENCHMARKS.md, error control)")
+def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
+    """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
+    every judged case that is not flagged and not already at the rounding floor (so that the
+    default sits where the error still follows the tolerance). Below the default the
+    sensitive case's error is ~1e-7 and no longer falls steadily: the rounding of 2 s of
+    steps, amplified ~1e4 as the loop's own truncation error is (its value changes with a
+    lane's position in a batch)."""
+    from ftsmc_jax.schema import DEFAULT_RTOL
+
+    cases = all_cases()
+    rtol = DEFAULT_RTOL["float64"] * 10
+    loose = _errors(cases, extra=[f"simulation.rtol={rtol:g}"])
+    default = _default_errors()
+    _show(f"rtol {rtol:g}", loose)
+    slow = {}
+    for name, (e, flagged) in default.items():
+        e_loose, flagged_loose = loose[name]
+        if e is None or flagged or flagged_loose or e_loose <= ROUNDING_FLOOR:
+            continue
+        if not e <= e_loose / 5:
+            slow[name] = (e_loose, e)
+    assert not slow, f"10x tighter rtol cut the error less than 5x: {slow}"
 
 
 # ------------------------------------------------------------ torque limit, fixed-step RK4

@@ -100,10 +100,18 @@ class TuneResult:
     held_out_cost: dict     # {"initial": ..., "tuned": ..., "random_search": ...}
 
 
+#: the tuner's own default: the fixed grid. Reverse mode through the error-controlled loop is
+#: a scan over ``max_steps`` checkpointed attempts, each one costing a step whether or not
+#: the trajectory still needs it (docs/model.md §6; BENCHMARKS.md, error control)
+TUNE_BASE = {"simulation": {"method": "rk4"}}
+
+
 def resolved_config(spec: TuneSpec) -> dict:
-    """The configuration of a tuning run: the base plus the run's horizon and torque limit."""
+    """The configuration of a tuning run: the base plus the run's horizon and torque limit,
+    on the fixed grid unless the configuration chooses the method."""
     return spec.source.resolve(values={"simulation.t_final": spec.t_final,
-                                       "controller.torque_limit": spec.torque_limit})
+                                       "controller.torque_limit": spec.torque_limit},
+                               base=TUNE_BASE)
 
 
 def manifest(spec: TuneSpec, cfg: dict) -> dict:

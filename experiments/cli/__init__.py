@@ -203,7 +203,8 @@ def cmd_simulate(args) -> int:
             "method": sim["method"], "rtol": sim["rtol"], "atol": sim["atol"],
             "max_steps": sim["max_steps"], "accepted_steps": int(s.accepted),
             "rejected_steps": int(s.rejected), "max_error_norm": float(s.max_error_norm),
-            "min_step": float(s.min_step), "inaccurate": bool(s.inaccurate)}
+            "min_step": float(s.min_step), "stalled": bool(s.stalled),
+            "inaccurate": bool(s.inaccurate)}
 
     with staged_output(args.out) as stage:
         np.savez(stage / "trajectory.npz", **traj)
