@@ -47,6 +47,7 @@ A trajectory is flagged ``inaccurate`` when it stalled, used up ``max_steps`` be
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,6 +109,27 @@ class StepStatistics:
     stalled: jax.Array
     inaccurate: jax.Array
     decisions: tuple | None = None
+
+
+class _Carry(NamedTuple):
+    """The loop's state between attempts: time, state (in the chart under FSAL), the first
+    stage and signals at it (FSAL), the proposed step, the last accepted error norm (PI),
+    metric accumulator, statistics, the sample slot or buffer, the index of the next sample,
+    attempts so far, the pace check's mark (t, attempts), halted."""
+
+    t: jax.Array
+    y: object
+    k1: object
+    out: object
+    h_prop: jax.Array
+    norm_prev: jax.Array
+    acc: object
+    stats: StepStatistics
+    samples: object
+    k_next: jax.Array
+    tries: jax.Array
+    mark: tuple
+    halted: jax.Array
 
 
 def _axpy(base, terms):
@@ -210,7 +232,7 @@ def make_adaptive_simulator(t_final: float, save_every: float,
             rhs_run, y_start, leave_run = f, x0, (lambda t1, y1: y1)
         k_start, out0 = rhs_run(zero_t, y_start)
 
-        def attempt(carry, decision=None):
+        def attempt(carry: _Carry, decision=None):
             (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
              mark, halted) = carry
             h = jnp.minimum(jnp.minimum(h_prop, h_max), t_end - t)
@@ -277,13 +299,13 @@ def make_adaptive_simulator(t_final: float, save_every: float,
                 rejected=stats.rejected + (active & ~accept).astype(stats.rejected.dtype)))
             stats_out = stats_out.replace(stalled=stats_out.stalled | stall,
                                           inaccurate=stats_out.inaccurate | stall)
-            carry_out = (t_out, tree_select(take, y_next, y_c),
-                    tree_select(take, ks[6], k1_c) if fsal else k1_c,
-                    tree_select(take, out_end, out_c) if fsal else out_c,
-                    jnp.where(active, h_next, h_prop),
-                    jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
-                    tree_select(take, new_acc, acc), stats_out, new_samples, new_k, tries1,
-                    mark, halted | stall)
+            carry_out = _Carry(t_out, tree_select(take, y_next, y_c),
+                               tree_select(take, ks[6], k1_c) if fsal else k1_c,
+                               tree_select(take, out_end, out_c) if fsal else out_c,
+                               jnp.where(active, h_next, h_prop),
+                               jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
+                               tree_select(take, new_acc, acc), stats_out, new_samples, new_k,
+                               tries1, mark, halted | stall)
             return carry_out, (h, accept)
 
         zero_i = jnp.zeros((), jnp.int32)
@@ -299,11 +321,11 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         elif save:
             samples0 = out0            # the slot of the sample being waited for
         # without FSAL the carried first stage is unused (recomputed in each attempt's chart)
-        carry = (zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
-                 jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                 jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
+        carry = _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
+                       jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
+                       jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
         decisions = None
-        going = lambda c: (c[0] < t_end) & ~c[12] & (c[10] < tol.max_steps)  # noqa: E731
+        going = lambda c: (c.t < t_end) & ~c.halted & (c.tries < tol.max_steps)  # noqa: E731
         if differentiable or replay:
             body = jax.checkpoint(attempt)
             carry, decisions = jax.lax.scan(body, carry, replayed, length=tol.max_steps)
@@ -312,10 +334,10 @@ def make_adaptive_simulator(t_final: float, save_every: float,
             # buffer written at a per-lane index inside one while loop is copied at every
             # attempt (measured: 25x slower over 8 s, growing with t_final)
             def interval(c, k):
-                c = jax.lax.while_loop(lambda c: going(c) & (c[9] <= k), lambda c: attempt(c)[0],
-                                       c)
+                c = jax.lax.while_loop(lambda c: going(c) & (c.k_next <= k),
+                                       lambda c: attempt(c)[0], c)
                 sample = jax.tree_util.tree_map(
-                    lambda v: jnp.where(c[9] > k, v, jnp.nan).astype(v.dtype), c[8])
+                    lambda v: jnp.where(c.k_next > k, v, jnp.nan).astype(v.dtype), c.samples)
                 return c, sample
             carry, later = jax.lax.scan(interval, carry,
                                         jnp.arange(1, n_samples, dtype=jnp.int32))
@@ -325,8 +347,8 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         else:
             carry = jax.lax.while_loop(going, lambda c: attempt(c)[0], carry)
         if save and buffered:
-            samples = carry[8]
-        t, y, _, _, _, _, acc, stats, _, _, _, _, _ = carry
+            samples = carry.samples
+        t, y, acc, stats = carry.t, carry.y, carry.acc, carry.stats
         x = leave_run(t, y) if fsal else y
         stats = stats.replace(inaccurate=stats.inaccurate | (t < t_end))
         _, out_final = f(t, x)

@@ -176,7 +176,10 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
 
 # ----------------------------------------------------------------------------- size check
 #: columns of an error-controlled study (``simulation.method`` other than rk4)
-STEP_FIELDS = ("accepted_steps", "rejected_steps", "max_error_norm", "stalled", "inaccurate")
+#: (column, StepStatistics field); every column is an integer count or flag but the norm
+STEP_FIELDS = (("accepted_steps", "accepted"), ("rejected_steps", "rejected"),
+               ("max_error_norm", "max_error_norm"), ("stalled", "stalled"),
+               ("inaccurate", "inaccurate"))
 
 
 def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
@@ -186,7 +189,7 @@ def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
     cols += [f"de0_{j + 1}" for j in range(n_joints)]
     cols += ["e0_norm", "force_amplitude", "mass_error", "coriolis_error", "gravity_error"]
     cols += [f"{m}_{j + 1}" for m in METRIC_NAMES for j in range(n_joints)]
-    cols += list(STEP_FIELDS) if adaptive else []
+    cols += [column for column, _ in STEP_FIELDS] if adaptive else []
     cols += ["diverged", "failed"]
     return cols
 
@@ -292,10 +295,8 @@ class StudyRunner:
         for name in METRIC_NAMES + ("diverged",):
             out[name] = np.asarray(getattr(metrics, name))[lo:hi]
         if steps is not None:   # error control: how each trajectory was integrated
-            for name, value in zip(STEP_FIELDS, (steps.accepted, steps.rejected,
-                                                 steps.max_error_norm, steps.stalled,
-                                                 steps.inaccurate)):
-                out[name] = np.asarray(value)[lo:hi]
+            for column, field in STEP_FIELDS:
+                out[column] = np.asarray(getattr(steps, field))[lo:hi]
         return out
 
     def _sharded_call(self, fn, indices):
@@ -394,9 +395,8 @@ class StudyRunner:
             row += [repr(float(data[f][i])) for f in DRAW_FIELDS[2:]]
             row += [repr(float(x)) for m in METRIC_NAMES for x in data[m][i]]
             if adaptive:
-                row += [str(int(data["accepted_steps"][i])), str(int(data["rejected_steps"][i])),
-                        repr(float(data["max_error_norm"][i])), str(int(data["stalled"][i])),
-                        str(int(data["inaccurate"][i]))]
+                row += [repr(float(data[c][i])) if c == "max_error_norm" else str(int(data[c][i]))
+                        for c, _ in STEP_FIELDS]
             row += [str(int(data["diverged"][i])), str(int(failed[i]))]
             lines.append(",".join(row))
         return "\n".join(lines) + "\n"

@@ -160,13 +160,12 @@ def cmd_simulate(args) -> int:
     from ftsmc_jax.builders import build_gains, build_setup
     from ftsmc_jax.config import to_toml
     from ftsmc_jax.metrics import METRIC_NAMES
-    from ftsmc_jax.simulator import simulator
+    from ftsmc_jax.simulator import describe_integration, simulator
 
     setup = build_setup(cfg)
     grid = setup.grid
     sim = cfg["simulation"]
-    steps = (f"{sim['method']} at rtol {sim['rtol']:g}, atol {sim['atol']:g}"
-             if sim["method"] != "rk4" else
+    steps = (describe_integration(sim) if sim["method"] != "rk4" else
              f"{grid.n_steps:,} steps ({len(grid.graded_h):,} graded)")
     print(f"ftsmc simulate: {cfg['controller']['kind']}, {grid.t_final:g} s, {steps}, "
           f"{sim['precision']}", file=sys.stderr)
