@@ -33,7 +33,8 @@ torque limit makes the chart change from step to step, docs/model.md §6).
 
 A trajectory whose step size collapses is halted early (the *pace check*): every 10,000
 attempts, one that advanced less than 5e-8 s per attempt over them, and at that pace cannot
-reach ``t_final`` within its remaining attempts, is flagged ``stalled`` instead of being
+reach ``t_final`` within its remaining attempts or within 100,000 more (whichever is fewer,
+so that the check does not depend on the horizon), is flagged ``stalled`` instead of being
 carried to ``max_steps`` (which, in a batch, holds every trajectory of the batch). Measured
 where this happens: the torque-limited loop, where one joint's torque is clipped and the
 other's is not, becomes stiff (the clipped joint's velocity drives the other joint's torque
@@ -191,6 +192,12 @@ def error_norm(error, y0, y1, tol: Tolerances):
 #: run at 5e-10 to 2.3e-8 s per attempt (tests/accuracy_cases.py, measured). A heuristic,
 #: set on those cases: a window of 2000 attempts and 1e-7 s halted one that would finish.
 _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
+#: ... and the projection looks at most this many windows ahead, so that the check does not
+#: depend on the horizon: on a 0.05 s run, "cannot reach t_final within max_steps" is false at
+#: 1e-8 s per attempt, and a torque-limited batch crawled on for millions of attempts (measured:
+#: 40 scenarios x 0.05 s, 50 N m, unfinished after 10 min). A crawling trajectory is now halted
+#: within 11 windows unless it is at most 10 windows (< 5 ms at the stall pace) from the end.
+_PACE_GRACE = 10
 
 
 def make_adaptive_simulator(t_final: float, save_every: float,
@@ -291,8 +298,9 @@ def make_adaptive_simulator(t_final: float, save_every: float,
             tries1 = tries + active.astype(tries.dtype)
             window_done = active & (tries1 - tries_mark >= _PACE_WINDOW)
             pace = (t_out - t_mark) / (tries1 - tries_mark).astype(dtype)
+            budget = jnp.minimum(tol.max_steps - tries1, _PACE_GRACE * _PACE_WINDOW)
             stall = window_done & (pace < _STALL_PACE) & (
-                (t_end - t_out) > pace * (tol.max_steps - tries1).astype(dtype))
+                (t_end - t_out) > pace * budget.astype(dtype))
             mark = (jnp.where(window_done, t_out, t_mark),
                     jnp.where(window_done, tries1, tries_mark))
             stats_out = tree_select(take, new_stats, stats.replace(

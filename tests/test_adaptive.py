@@ -185,8 +185,10 @@ def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
     """A torque-limited start whose loop turns stiff (one joint clipped, the other not: the
     step size falls to ~5e-10 s): the pace check halts it within a few windows of attempts,
     flagged stalled and inaccurate, its samples after the halt NaN; a gentle start of the
-    same structure is not flagged."""
+    same structure is not flagged. The budget is 1e9 attempts, so that the check must not
+    depend on it: at ~5e-10 s per attempt the remaining 0.05 s "fits" in 1e9 attempts."""
     over = DOPRI5 + ["simulation.t_final=0.05", "controller.torque_limit=50.0",
+                     "simulation.max_steps=1000000000",
                      "disturbance.amplitude=4.14", "plant.mass_error=-0.28",
                      "plant.coriolis_error=0.023", "plant.gravity_error=-0.29"]
     stiff = build_setup(resolve_config(overrides=over + [
@@ -197,7 +199,7 @@ def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
     r = run(stiff.system, stiff.scenario)
     attempts = int(r.steps.accepted + r.steps.rejected)
     assert bool(r.steps.stalled) and bool(r.steps.inaccurate), attempts
-    assert attempts <= 30_000        # halted, not carried to max_steps (1e7)
+    assert attempts <= 30_000        # halted, not carried to max_steps
     q = np.asarray(r.trajectory.outputs.q)
     assert np.isnan(q[-1]).all() and np.isfinite(q[0]).all()
     g = run(gentle.system, gentle.scenario)

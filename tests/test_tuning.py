@@ -17,10 +17,14 @@ from ftsmc_tuning.parametrize import (ALPHA_MARGIN, BETA_FLOOR, K_FLOOR, Paramet
                                       perturbed_gains)
 from ftsmc_tuning.study import TuneSpec, run_tune
 
+# the baselines: a random search of 2 candidates (CMA-ES runs for a wall time, so its
+# results differ from run to run: tested on its own below); a 16-scenario verification
 TUNE = ["tune", "--steps", "4", "--batch", "2", "--t-final", "0.03", "--val-every", "2",
-        "--held-out", "1", "--baseline", "2"]
+        "--held-out", "1", "--baseline", "2", "--baselines", "random_search",
+        "--verify", "16"]
 # the same run as a spec (what the command builds from TUNE)
-TUNE_RUN = TuneSpec(steps=4, batch=2, t_final=0.03, val_every=2, held_out=1, baseline=2)
+TUNE_RUN = TuneSpec(steps=4, batch=2, t_final=0.03, val_every=2, held_out=1, baseline=2,
+                    baselines=("random_search",), verify=16)
 
 
 @pytest.fixture(scope="module")
@@ -144,8 +148,12 @@ def test_one_python_call_runs_the_same_tuning_as_the_command(tuned, tmp_path):
         assert (out / name).read_text() == (tuned / name).read_text()
     report = json.loads((out / "report.json").read_text())
     cli_report = json.loads((tuned / "report.json").read_text())
-    assert {k: v for k, v in report.items() if k != "timing_s"} == \
-        {k: v for k, v in cli_report.items() if k != "timing_s"}
+    timed = ("timing_s", "methods")     # wall times
+    assert {k: v for k, v in report.items() if k not in timed} == \
+        {k: v for k, v in cli_report.items() if k not in timed}
+    for name, m in report["methods"].items():
+        assert m["curve"][-1]["held_out_cost"] == cli_report["methods"][name]["curve"][-1][
+            "held_out_cost"] == report["held_out_cost"]["tuned" if name == "gradient" else name]
     assert result.held_out_cost == report["held_out_cost"]
     assert float(np.asarray(result.gains.k1)[0]) == report["gains"]["tuned"]["k1_1"]
 
@@ -175,6 +183,11 @@ def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monke
                                         (["--budget", "-1"], "--budget"),
                                         (["--bound", "loose"], "--bound"),
                                         (["--lr", "nan"], "--lr"),
+                                        (["--risk", "cvar:1"], "--risk"),
+                                        (["--risk", "worst"], "--risk"),
+                                        (["--baselines", "nelder_mead"], "--baselines"),
+                                        (["--verify", "-1"], "--verify"),
+                                        (["--baseline-seconds", "0"], "--baseline-seconds"),
                                         (["--limit-weight", "-1"], "--limit-weight")])
 def test_bad_options(bad, where, tmp_path, capsys):
     assert main(["tune", "--out", str(tmp_path / "x"), *bad]) == 2
@@ -213,12 +226,16 @@ def test_manifest_keeps_the_keys_runs_were_resumed_with():
     from ftsmc_experiments.cli import build_parser
     from ftsmc_tuning.study import manifest, resolved_config
 
-    args = build_parser().parse_args([*TUNE, "--out", "unused", "--set",
+    first_options = TUNE[:TUNE.index("--baselines")]     # the options the first version had
+    args = build_parser().parse_args([*first_options, "--out", "unused", "--set",
                                       "controller.k1=[40,20]"])
-    spec = dataclasses.replace(TUNE_RUN, overrides=("controller.k1=[40,20]",))
+    spec = dataclasses.replace(TUNE_RUN, overrides=("controller.k1=[40,20]",),
+                               baselines=TuneSpec().baselines, verify=TuneSpec().verify)
     cfg = resolved_config(spec)
     got = manifest(spec, cfg)
     assert set(got) == FIRST_MANIFEST_KEYS
+    # options added later are in the manifest where they differ from their defaults
+    assert set(manifest(TUNE_RUN, cfg)) == FIRST_MANIFEST_KEYS | {"baselines", "verify"}
     parsed = json.loads(json.dumps({k: getattr(args, k) for k in FIRST_MANIFEST_KEYS - {"config"}},
                                    default=list))
     assert got == {**parsed, "config": cfg}
@@ -249,3 +266,82 @@ def test_tuner_gradient_matches_central_differences(tuned):
         ad = sum(float(jnp.sum(a * b)) for a, b in zip(jax.tree_util.tree_leaves(grad),
                                                         jax.tree_util.tree_leaves(d)))
         assert ad == pytest.approx(fd, rel=2e-5), (i, ad, fd)
+
+
+@pytest.mark.slow
+def test_verification_runs_the_held_out_monte_carlo_on_the_tuned_plant(tuned):
+    """The verification studies: the Monte Carlo engine on held-out scenarios of the tuning
+    distribution (their mean ISE equals the tuner's own cost of the same scenarios, which
+    fails if the engine drew other scenarios, ran another plant or other gains), side by side
+    in report.md with intervals."""
+    from ftsmc_tuning.parametrize import gains_from_columns
+    from ftsmc_tuning.study import build_tuner, resolved_config
+    from ftsmc_tuning.verify import VERIFY_SEED_OFFSET
+
+    report = json.loads((tuned / "report.json").read_text())
+    v = report["verification"]
+    tuner, _ = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
+    for name in ("initial", "tuned"):
+        assert v[name]["n"] == 16 and v[name]["inaccurate"] == 0
+        g = gains_from_columns(report["gains"][name], tuner.setup.system.gains)
+        own = tuner.set_cost(g, VERIFY_SEED_OFFSET, 16 // TUNE_RUN.batch)
+        # the clipped loop amplifies the last-bit differences between batch widths (16 lanes
+        # here, 2 in the tuner) to ~1e-5 relative (measured); a wrong draw, plant or gain
+        # set is off by far more
+        assert v[name]["ise"]["mean"]["value"] == pytest.approx(own, rel=1e-4)
+        lo, hi = v[name]["ise"]["mean"]["ci95"]
+        assert lo < v[name]["ise"]["mean"]["value"] < hi
+        assert 0 <= v[name]["failure_rate"]["value"] <= 1
+    md = (tuned / "report.md").read_text()
+    assert "| ISE, sum over joints (rad^2 s), p99 |" in md and "| random search |" in md
+    assert (tuned / "cost_vs_time.png").stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_cma_es_keeps_every_candidate_feasible_and_improves_its_batch_cost(tuned):
+    """CMA-ES in the tuner's parametrization for a few seconds: every generation's mean meets
+    the budget and the fixed-time conditions, evaluations come in whole generations, and the
+    answer's training cost on the batches it saw is below the start's (CMA-ES that does
+    nothing, or searches the wrong space, fails)."""
+    from ftsmc_tuning import blackbox
+    from ftsmc_tuning.study import build_tuner, resolved_config
+
+    tuner, budget = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
+    r = blackbox.cma_es(tuner, seconds=8.0, seed=3)
+    assert r.evaluations % blackbox.CMA_POPULATION == 0 and r.evaluations >= 16
+    for snap in r.snapshots:
+        g = snap.gains
+        assert tuner.bound(g) <= budget * (1 + 1e-12)
+        assert float(jnp.min(g.k1)) > 0 and 0 < float(g.alpha1) < 1 and float(g.beta2) > 1
+    seen = r.evaluations // blackbox.CMA_POPULATION
+    start = np.mean([float(tuner.cost_of_gains(tuner.setup.system.gains, tuner.train_batch(k)))
+                     for k in range(seen)])
+    answer = np.mean([float(tuner.cost_of_gains(r.gains, tuner.train_batch(k)))
+                      for k in range(seen)])
+    assert answer < start
+
+
+@pytest.mark.slow
+def test_a_diverged_training_step_returns_to_the_best_gains_with_half_the_step(tuned):
+    """A step whose training cost is not finite must not leave the iterate where a scenario
+    diverged (skipping it would, for good): the iterate returns to the best validated gains
+    and the next steps are half as long (Adam's step is linear in its learning rate)."""
+    from ftsmc_tuning.study import build_tuner, resolved_config
+
+    tuner, _ = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
+    ones = jax.tree_util.tree_map(jnp.ones_like, tuner.param.raw(tuner.setup.system.gains))
+    calls = []
+
+    def fake_value_and_grad(u, batch):      # a constant gradient; step 2's cost diverges
+        calls.append(u)
+        return (jnp.nan if len(calls) == 3 else 1.0), ones
+
+    tuner.value_and_grad = fake_value_and_grad
+    leaves = lambda u: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(u)])  # noqa: E731
+    state = tuner.run(tuner.initial_state())
+    assert state["step_scale"] == 0.5 and len(calls) == TUNE_RUN.steps
+    np.testing.assert_array_equal(leaves(calls[3]), leaves(state["best_u"]))
+    full = leaves(calls[1]) - leaves(calls[0])         # Adam's first steps: -lr sign(g)
+    half = leaves(state["u"]) - leaves(calls[3])
+    np.testing.assert_allclose(full, -TUNE_RUN.lr, rtol=1e-6)
+    np.testing.assert_allclose(half, -TUNE_RUN.lr / 2, rtol=1e-3)

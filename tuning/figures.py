@@ -67,3 +67,25 @@ def write_figures(out: Path, history, traces, g_start, g_tuned) -> list[str]:
     fig.savefig(out / "tracking.png", dpi=110)
     plt.close(fig)
     return ["loss.png", "gains.png", "tracking.png"]
+
+
+def write_comparison_figure(out: Path, curves: dict, initial: float, risk: str) -> str:
+    """``cost_vs_time.png``: every method's held-out cost against wall time and against
+    simulated trajectory-seconds (one curve per method, the starting gains' cost dotted)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for ax, key, label in ((axes[0], "wall_time_s", "wall time (s, compilation included)"),
+                           (axes[1], "trajectory_seconds", "simulated trajectory-seconds")):
+        for name, points in curves.items():
+            ax.plot([p[key] for p in points], [p["held_out_cost"] for p in points], "o-",
+                    ms=4, label=name.replace("_", " "))
+        ax.axhline(initial, color="0.5", ls=":", label="initial gains")
+        ax.set_xlabel(label)
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_yscale("log")
+    axes[0].set_ylabel(f"held-out cost ({risk})")
+    axes[0].legend()
+    fig.suptitle("Held-out cost of each method's answer so far")
+    fig.tight_layout()
+    fig.savefig(out / "cost_vs_time.png", dpi=110)
+    plt.close(fig)
+    return "cost_vs_time.png"

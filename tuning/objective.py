@@ -1,4 +1,5 @@
-"""The tuning objective: mean over a batch of scenarios of a differentiable tracking cost.
+"""The tuning objective: the mean (or a tail risk, tuning/risk.py) over a batch of scenarios
+of a differentiable tracking cost.
 
 Per scenario: ``sum_i ISE_i + w_effort sum_i int tau_i^2 dt + w_variation sum_i TV(tau_i)``
 (integrated squared error, torque effort, torque total variation = chattering), from the
@@ -34,6 +35,8 @@ import jax.numpy as jnp
 from ftsmc_jax.simulator import simulator
 from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
 
+from .risk import Risk
+
 
 #: the default penalty starts at this multiple of the ISE (see the module docstring)
 LIMIT_BALANCE = 10.0
@@ -52,12 +55,12 @@ def scenario_batch(dist: ScenarioDistribution, system, seed: int, first: int, si
     return scenarios
 
 
-def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = True,
-              limit_weight: float = 0.0):
-    """``cost(gains, scenarios) -> ()``: the batch mean of the per-scenario cost, with the
-    simulator of ``setup`` (grid, metrics, system; only the gains are replaced).
-    ``checkpoint`` rematerialises each step in reverse mode (the default gradient strategy:
-    ``ftsmc bench`` measured it 3.2x faster than forward mode for the 14 gain components)."""
+def make_scenario_costs(setup, weights: CostWeights = CostWeights(), checkpoint: bool = True,
+                        limit_weight: float = 0.0):
+    """``costs(gains, scenarios) -> (batch,)``: the cost of every scenario, with the simulator
+    of ``setup`` (grid, metrics, system; only the gains are replaced). ``checkpoint``
+    rematerialises each step in reverse mode (the default gradient strategy: ``ftsmc bench``
+    measured it 3.2x faster than forward mode for the 14 gain components)."""
     sim = simulator(setup, checkpoint=checkpoint)
 
     def per_scenario(m):
@@ -70,12 +73,20 @@ def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = Tr
             c = c + weights.variation * jnp.sum(m.torque_variation)
         return c
 
-    def cost(gains, scenarios):
+    def costs(gains, scenarios):
         system = setup.system.with_gains(gains)
         metrics = jax.vmap(sim, in_axes=(None, 0))(system, scenarios).metrics
-        return jnp.mean(jax.vmap(per_scenario)(metrics))
+        return jax.vmap(per_scenario)(metrics)
 
-    return cost
+    return costs
+
+
+def make_cost(setup, weights: CostWeights = CostWeights(), checkpoint: bool = True,
+              limit_weight: float = 0.0, risk: Risk = Risk()):
+    """``cost(gains, scenarios) -> ()``: the ``risk`` (tuning/risk.py; default the mean) of
+    the per-scenario costs of a batch (``make_scenario_costs``)."""
+    costs = make_scenario_costs(setup, weights, checkpoint, limit_weight)
+    return lambda gains, scenarios: risk(costs(gains, scenarios))
 
 
 def balanced_limit_weight(setup, gains, scenarios, balance: float = LIMIT_BALANCE) -> float:

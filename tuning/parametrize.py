@@ -140,3 +140,13 @@ def gain_columns(g: Gains) -> dict:
     for k in EXPONENTS:
         cols[k] = float(getattr(g, k))
     return cols
+
+
+def gains_from_columns(cols: dict, like: Gains) -> Gains:
+    """The inverse of ``gain_columns`` (a history row back to ``Gains``, shaped and typed like
+    ``like``): exact, the columns are the float64 values themselves."""
+    dtype = like.k1.dtype
+    ks = {k: jnp.asarray([cols[f"{k}_{j + 1}"] for j in range(jnp.size(getattr(like, k)))],
+                         dtype).reshape(jnp.shape(getattr(like, k))) for k in K_NAMES}
+    return like.replace(**ks, **{k: jnp.asarray(cols[k], dtype).reshape(jnp.shape(getattr(
+        like, k))) for k in EXPONENTS})

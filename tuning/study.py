@@ -4,9 +4,14 @@ beta by gradient descent through the simulation (what ``ftsmc tune`` runs).
 Default task: the paper's plant with its model errors (0.2), random initial errors (ball of
 0.3 rad and 0.3 rad/s) and random multisine forces (0-1 N), a 50 N m torque limit, a 0.5 s
 horizon, and the settling-time budget T1 + T2 <= the paper's T0 = 0.829 s (paper (14) + (19)
-of the starting gains) enforced at every iterate. Writes ``gains.toml`` (a full configuration:
-``ftsmc simulate --config DIR/gains.toml``), ``history.csv``, ``report.json`` and figures;
-``checkpoint.npz`` after every step, so a resumed run continues with the identical history.
+of the starting gains) enforced at every iterate. Then the gradient-free baselines
+(tuning/blackbox.py: CMA-ES and random search), each for the gradient run's wall time; every
+method's answer scored on the held-out set at a few points of its run; and a Monte Carlo
+verification of the starting and the tuned gains (tuning/verify.py). Writes ``gains.toml`` (a
+full configuration: ``ftsmc simulate --config DIR/gains.toml``), the baselines' gains,
+``history.csv``, ``report.json``, ``report.md`` and figures; ``checkpoint.npz`` after every
+step, so a resumed run continues with the identical history (the baselines, run for a wall
+time, are run again).
 """
 from __future__ import annotations
 
@@ -32,15 +37,26 @@ from ftsmc_jax.forces import FAMILIES
 from ftsmc_jax.simulator import simulator
 from ftsmc_jax.scenarios import ScenarioDistribution
 
+from . import blackbox
+from .blackbox import SearchResult, Snapshot
 from .floor import cost_floor
 from .objective import CostWeights, scenario_batch
-from .parametrize import EXPONENTS, K_NAMES, gain_columns
+from .parametrize import EXPONENTS, K_NAMES, gain_columns, gains_from_columns
+from .risk import parse_risk
 from .tuner import TEST_SEED_OFFSET, Tuner, TunerOptions
+from .verify import report_table, verify
 
 MANIFEST = "tune_manifest.json"
-# value_and_grad costs at most ~4 forward runs per step (``ftsmc bench``): the random-search
-# baseline gets 4 candidate evaluations per gradient step, i.e. at least the same compute.
-BASELINE_EVALS_PER_STEP = 4
+#: the gradient-free baselines (tuning/blackbox.py), each run for the gradient method's wall
+#: time
+BASELINES = ("cma_es", "random_search")
+#: fields added after the first version: left out of the manifest at their defaults, so that
+#: runs written before them still resume
+LATER_FIELDS = {"risk": "mean", "baselines": BASELINES, "verify": 1024,
+                "baseline_seconds": None}
+#: points of each method's held-out cost-against-time curve (each costs one held-out
+#: evaluation, outside the methods' budgets)
+CURVE_POINTS = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,8 +84,12 @@ class TuneSpec(study.ConfiguredSpec):
     variation_weight: float = 0.0           # per N m
     limit_weight: float | None = None       # per (N m)^2 s; None: balanced (objective.py)
     held_out: int = 4                       # held-out batches
-    baseline: int | None = None             # random-search candidates; None: 4 per step
+    baseline: int | None = None             # random-search candidates; None: equal wall time
     resume: bool = False                    # continue the run in the output folder
+    risk: str = "mean"                      # "mean" | "cvar:A" (tuning/risk.py)
+    baselines: tuple[str, ...] = BASELINES  # gradient-free methods run at equal wall time
+    verify: int = 1024                      # held-out Monte Carlo scenarios; 0: none
+    baseline_seconds: float | None = None   # s per baseline; None: the gradient run's time
 
     def check(self) -> None:
         """Raise ConfigError (one line naming the option) for the first invalid field."""
@@ -90,6 +110,15 @@ class TuneSpec(study.ConfiguredSpec):
         study.check_range(self.plant_error, "plant_error", above=-1)
         if self.baseline is not None:
             study.check_int(self.baseline, "baseline", minimum=0)
+        try:
+            parse_risk(self.risk)
+        except ValueError as e:
+            study.fail("risk", str(e))
+        for name in self.baselines:
+            study.check_choice(name, "baselines", BASELINES, "baseline")
+        study.check_int(self.verify, "verify", minimum=0)
+        if self.baseline_seconds is not None:
+            study.check_number(self.baseline_seconds, "baseline_seconds", above=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,7 +149,8 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
     in place of its path), so that runs written by it still resume. The configuration comes
     last: a resume that changed ``--t-final`` is refused naming ``t_final``, not the
     configuration it also changed."""
-    plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")}
+    plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")
+             and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k]))}
     return study.as_plain({**plain, "command": "tune", "config": cfg})
 
 
@@ -140,7 +170,8 @@ def build_tuner(spec: TuneSpec, cfg: dict):
                         budget=budget, bound_kind=spec.bound,
                         fresh_batches=not spec.fixed_batch, val_every=spec.val_every,
                         patience=spec.patience, limit_weight=spec.limit_weight,
-                        weights=CostWeights(spec.effort_weight, spec.variation_weight))
+                        weights=CostWeights(spec.effort_weight, spec.variation_weight),
+                        risk=parse_risk(spec.risk))
     return Tuner(setup, dist, opts), budget
 
 
@@ -171,7 +202,7 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     study.prepare_output(out, manifest(spec, cfg), resume=spec.resume,
                          manifest_path=out / MANIFEST, what="tuning run")
     study.enable_precision()
-
+    t_start = time.perf_counter()
     tuner, budget = build_tuner(spec, cfg)
     setup = tuner.setup
     ckpt = out / "checkpoint.npz"
@@ -191,66 +222,164 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
         write_text_atomic(out / "history.csv", history_csv(st["history"]))
 
     state = tuner.run(state, ckpt, progress)
-    tune_s = time.perf_counter() - t0
+    tune_s = state["elapsed"][-1] if state["elapsed"] else 0.0
     if state["stopped_early"]:
         log(f"  stopped early after step {state['step']}: no validation improvement")
-
-    n_base = spec.baseline if spec.baseline is not None else \
-        BASELINE_EVALS_PER_STEP * len(state["history"])
-    log(f"  random-search baseline: {n_base} candidates")
-    t1 = time.perf_counter()
-    base_score, base_gains = tuner.random_search(n_base, spec.seed + 7) if n_base else (None,
-                                                                                        None)
-    base_s = time.perf_counter() - t1
-
     g_start = setup.system.gains
     g_tuned = tuner.gains(state["best_u"])
-    test = {name: tuner.mean_cost(g, TEST_SEED_OFFSET, spec.held_out)
-            for name, g in (("initial", g_start), ("tuned", g_tuned))
-            + ((("random_search", base_gains),) if base_gains is not None else ())}
-    train = {name: tuner.mean_cost(g, 0, 1) for name, g in
+    searches = {"gradient": gradient_search(tuner, state, g_tuned)}
+    searches.update(run_baselines(tuner, spec, spec.baseline_seconds or tune_s, log))
+
+    log(f"  held-out cost against time: {CURVE_POINTS} points per method")
+    t_curves = time.perf_counter()
+    initial = tuner.set_cost(g_start, TEST_SEED_OFFSET, spec.held_out)
+    curves = {name: held_out_curve(tuner, r, spec.held_out, initial)
+              for name, r in searches.items()}
+    test = {"initial": initial,
+            "tuned": curves["gradient"][-1]["held_out_cost"],
+            **{name: curves[name][-1]["held_out_cost"] for name in searches
+               if name != "gradient"}}
+    train = {name: tuner.set_cost(g, 0, 1) for name, g in
              (("initial", g_start), ("tuned", g_tuned))}
     peaks = _peaks_and_traces(tuner, g_start, g_tuned)
     floor = _held_out_floor(tuner, spec) if setup.system.torque_limited else None
+    tuned_cfg = with_gains(cfg, g_tuned)
+    write_text_atomic(out / "gains.toml", to_toml(tuned_cfg))
+    for name, r in searches.items():       # each baseline's answer, to be used or compared
+        if name != "gradient":
+            write_text_atomic(out / f"gains_{name}.toml", to_toml(with_gains(cfg, r.gains)))
+    t_verify = time.perf_counter()
+    verification = (verify(spec, {"initial": cfg, "tuned": tuned_cfg}, out, spec.verify, log)
+                    if spec.verify else None)
+    t_done = time.perf_counter()
+    others = {name: searches[name].gains for name in searches if name != "gradient"}
     report = {
-        "budget": budget, "bound_kind": spec.bound,
+        "budget": budget, "bound_kind": spec.bound, "risk": tuner.opts.risk.name,
         "limit_weight": tuner.limit_weight,
         "held_out_cost": test, "train_cost_first_batch": train,
         "held_out_improvement": test["initial"] / test["tuned"],
-        "tuned_vs_random_search": (test["random_search"] / test["tuned"]
-                                   if "random_search" in test else None),
+        **{f"tuned_vs_{name}": test[name] / test["tuned"] for name in others},
         # what no controller can beat under the torque limit (tuning/floor.py)
         "held_out_floor": floor,
         "largest_possible_improvement": (test["initial"] / floor if floor else None),
         "bounds": {"initial": tuner.bound(g_start), "tuned": tuner.bound(g_tuned),
-                   **({"random_search": tuner.bound(base_gains)} if base_gains is not None
-                      else {})},
+                   **{name: tuner.bound(g) for name, g in others.items()}},
         "peak_torque_held_out_scenario": {k: v["peak"] for k, v in peaks.items()},
         "gains": {"initial": gain_columns(g_start), "tuned": gain_columns(g_tuned),
-                  **({"random_search": gain_columns(base_gains)} if base_gains is not None
-                     else {})},
+                  **{name: gain_columns(g) for name, g in others.items()}},
         "steps_run": len(state["history"]), "stopped_early": state["stopped_early"],
         "best_validation_cost": state["best_val"],
-        "random_search": {"candidates": n_base, "best_train_batch_score": base_score},
-        "timing_s": {"tuning": tune_s, "random_search": base_s},
+        "methods": {name: {"evaluations": r.evaluations, "wall_time_s": r.elapsed_s,
+                           "trajectory_seconds": (r.snapshots[-1].trajectory_seconds
+                                                  if r.snapshots else 0.0),
+                           "held_out_cost": curves[name][-1]["held_out_cost"],
+                           "curve": curves[name]} for name, r in searches.items()},
+        "timing_s": {"tuning": tune_s, **{name: searches[name].elapsed_s for name in others},
+                     "held_out_curves_and_floor": t_verify - t_curves,
+                     "verification": t_done - t_verify, "total": t_done - t_start},
+        "verification": verification,
     }
-    tuned_cfg = json.loads(json.dumps(cfg))
-    for k, v in _nested_gains(g_tuned).items():
-        tuned_cfg["controller"][k] = v
-
-    write_text_atomic(out / "gains.toml", to_toml(tuned_cfg))
     write_text_atomic(out / "history.csv", history_csv(state["history"]))
     write_json(out / "report.json", report)
-    from .figures import write_figures     # matplotlib, only once there is something to draw
+    write_text_atomic(out / "report.md", report_markdown(spec, report))
+    from .figures import write_comparison_figure, write_figures  # matplotlib, only now
 
     write_figures(out, state["history"], peaks, g_start, g_tuned)
+    write_comparison_figure(out, curves, test["initial"], tuner.opts.risk.name)
     log(f"  held-out cost: initial {test['initial']:.4g}, tuned {test['tuned']:.4g} "
         f"({report['held_out_improvement']:.2f}x better)"
-        + (f", random search {test['random_search']:.4g}" if "random_search" in test else "")
+        + "".join(f", {name.replace('_', ' ')} {test[name]:.4g}" for name in others)
         + (f"; floor for any controller {floor:.4g} ({test['initial'] / floor:.2f}x at most)"
            if floor else ""))
-    log(f"  wrote {out_dir}: gains.toml, history.csv, report.json, figures")
+    log(f"  wrote {out_dir}: gains.toml, history.csv, report.json, report.md, figures "
+        f"({time.perf_counter() - t_start:.0f} s in all)")
     return TuneResult(out_dir=out, report=report, gains=g_tuned, held_out_cost=test)
+
+
+def gradient_search(tuner, state, g_tuned) -> SearchResult:
+    """The gradient run as a search: a snapshot at every validation, holding the gains
+    validated best so far (what the run would answer if stopped there)."""
+    per_eval = tuner.opts.batch * float(tuner.setup.grid.t_final)
+    like, snaps, best = tuner.setup.system.gains, [], None
+    for row, elapsed in zip(state["history"], state["elapsed"]):
+        if row["val_loss"] is not None and (best is None or row["val_loss"] < best["val_loss"]):
+            best = row
+        if row["val_loss"] is not None:
+            snaps.append(Snapshot(elapsed, row["step"] + 1, (row["step"] + 1) * per_eval,
+                                  gains_from_columns(best, like)))
+    if snaps:   # the answer itself (best_u), exactly
+        snaps[-1] = dataclasses.replace(snaps[-1], gains=g_tuned)
+    return SearchResult("gradient", g_tuned, len(state["history"]),
+                        state["elapsed"][-1] if state["elapsed"] else 0.0, tuple(snaps))
+
+
+def run_baselines(tuner, spec: TuneSpec, seconds: float, log) -> dict:
+    """Each baseline of ``spec`` for ``seconds`` of wall time (the gradient run's), or the
+    random search for ``spec.baseline`` candidates when that is given."""
+    out = {}
+    for name in spec.baselines:
+        if name == "random_search" and spec.baseline == 0:
+            continue
+        log(f"  baseline {name.replace('_', ' ')}: "
+            + (f"{spec.baseline} candidates" if name == "random_search" and spec.baseline
+               else f"{seconds:.0f} s of wall time"))
+        if name == "cma_es":
+            out[name] = blackbox.cma_es(tuner, seconds, spec.seed)
+        else:
+            out[name] = (blackbox.random_search(tuner, spec.seed + 7, candidates=spec.baseline)
+                         if spec.baseline else
+                         blackbox.random_search(tuner, spec.seed + 7, seconds=seconds))
+        log(f"    {out[name].evaluations} evaluations in {out[name].elapsed_s:.0f} s")
+    return out
+
+
+def held_out_curve(tuner, result: SearchResult, held_out: int, initial: float) -> list[dict]:
+    """The held-out cost at ``CURVE_POINTS`` of the search's snapshots (the last one is the
+    answer), after the start (time 0: the starting gains, whose cost is ``initial``)."""
+    points = list(blackbox.thin(result.snapshots, CURVE_POINTS))
+    if not points or points[-1].gains is not result.gains:
+        points.append(Snapshot(points[-1].elapsed_s if points else 0.0,
+                               points[-1].evaluations if points else 0,
+                               points[-1].trajectory_seconds if points else 0.0,
+                               result.gains))
+    return [{"wall_time_s": 0.0, "evaluations": 0, "trajectory_seconds": 0.0,
+             "held_out_cost": initial}] + [
+        {"wall_time_s": p.elapsed_s, "evaluations": p.evaluations,
+         "trajectory_seconds": p.trajectory_seconds,
+         "held_out_cost": tuner.set_cost(p.gains, TEST_SEED_OFFSET, held_out)}
+        for p in points]
+
+
+def report_markdown(spec: TuneSpec, report: dict) -> str:
+    """``report.md``: the methods side by side, then the Monte Carlo verification."""
+    test, methods = report["held_out_cost"], report["methods"]
+    lines = [f"# Tuning report (risk: {report['risk']})", "",
+             f"Held-out cost ({spec.held_out} x {spec.batch} scenarios, {spec.t_final:g} s, "
+             f"torque limit {spec.torque_limit:g} N m; the plant as configured) of each "
+             "method's answer"
+             + (f", each baseline run for {spec.baseline_seconds:g} s:" if spec.baseline_seconds
+                else ", every method run for the gradient method's wall time:"), "",
+             "| method | held-out cost | vs initial | evaluations | wall time (s) | "
+             "trajectory-seconds |", "|---|---|---|---|---|---|",
+             f"| initial gains | {test['initial']:.4g} | 1.00x | - | - | - |"]
+    for name, m in methods.items():
+        lines.append(f"| {name.replace('_', ' ')} | {m['held_out_cost']:.4g} | "
+                     f"{test['initial'] / m['held_out_cost']:.2f}x | {m['evaluations']} | "
+                     f"{m['wall_time_s']:.0f} | {m['trajectory_seconds']:.3g} |")
+    lines += ["", "An evaluation is one batch of scenarios (a gradient step evaluates its batch"
+              " and differentiates through it). Figure: cost_vs_time.png.", ""]
+    if report["verification"]:
+        v = report["verification"]
+        lines += [f"## Monte Carlo verification ({v['initial']['n']} held-out scenarios)", "",
+                  report_table(v)]
+    return "\n".join(lines) + "\n"
+
+
+def with_gains(cfg: dict, g) -> dict:
+    """A copy of the configuration ``cfg`` with the gains ``g``."""
+    new = json.loads(json.dumps(cfg))
+    new["controller"].update(_nested_gains(g))
+    return new
 
 
 def _nested_gains(g) -> dict:

@@ -1,17 +1,19 @@
 """Gradient-based gain tuning with optax, checkpointed so that a resumed run continues with
-the identical history, and a random-search baseline at the same simulation budget.
+the identical history (the gradient-free baselines are in tuning/blackbox.py).
 
 One step: draw the step's training batch (fresh indices per step, or the same batch every
 step), evaluate the cost of the current feasible gains and its gradient with respect to the
 unconstrained parameters (reverse mode through the checkpointed scan), and apply
 ``apply_if_finite(chain(clip_by_global_norm, adam))``. Every ``val_every`` steps the gains are
 scored on a fixed validation set; the best are kept, and the run stops early after
-``patience`` evaluations without improvement.
+``patience`` evaluations without improvement. A step whose training cost is not finite (a
+scenario diverged) sends the iterate back to the best validated gains and halves the step.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import jax
@@ -21,15 +23,11 @@ import optax
 
 from ftsmc_jax._output import write_npz_atomic
 
-from .objective import (CostWeights, balanced_limit_weight, make_cost, scenario_batch,
-                        surrogate_setup)
-from .parametrize import (EXPONENTS, K_NAMES, Parametrization, RawGains, enforce_budget,
-                          feasible_gains, gain_columns, joint_bound, perturbed_gains)
+from .objective import (CostWeights, balanced_limit_weight, make_cost, make_scenario_costs,
+                        scenario_batch, surrogate_setup)
+from .parametrize import Parametrization, feasible_gains, gain_columns, joint_bound
+from .risk import Risk
 
-#: random-search candidates scored together in one vmapped call
-RANDOM_SEARCH_GROUP = 4
-# one random draw per gain component, in this order (the baseline's key stream)
-RAW_NAMES = K_NAMES + EXPONENTS
 # Scenario streams: disjoint seeds for training, validation and the held-out test.
 VALIDATION_SEED_OFFSET = 1_000_003
 TEST_SEED_OFFSET = 2_000_003
@@ -51,6 +49,7 @@ class TunerOptions:
     weights: CostWeights = CostWeights()
     # per (N m)^2 s above the torque limit (surrogate only); None: balanced (objective.py)
     limit_weight: float | None = None
+    risk: Risk = Risk()      # how a batch's per-scenario costs become one (tuning/risk.py)
 
 
 def make_optimizer(opts: TunerOptions):
@@ -64,9 +63,13 @@ class Tuner:
         self.setup, self.dist, self.opts = setup, dist, opts
         self.param = Parametrization(setup.system.gains)
         # reported costs: the plant as configured (clipped torque if limited)
-        self.cost_of_gains = jax.jit(make_cost(setup, opts.weights, checkpoint=False))
-        self.cost_of_gain_group = jax.jit(jax.vmap(make_cost(setup, opts.weights,
-                                                             checkpoint=False)))
+        cost = make_cost(setup, opts.weights, checkpoint=False, risk=opts.risk)
+        self.cost_of_gains = jax.jit(cost)
+        self.scenario_costs = jax.jit(make_scenario_costs(setup, opts.weights,
+                                                          checkpoint=False))
+        # a group of candidates, each on its own batch (random search) or on one (CMA-ES)
+        self.cost_of_gain_group = jax.jit(jax.vmap(cost))
+        self.cost_of_candidates = jax.jit(jax.vmap(cost, in_axes=(0, None)))
         # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
         self.limit_weight = 0.0
         if setup.system.torque_limited:
@@ -74,7 +77,7 @@ class Tuner:
                                  balanced_limit_weight(setup, setup.system.gains,
                                                        self.train_batch(0)))
         surrogate = make_cost(surrogate_setup(setup), opts.weights,
-                              limit_weight=self.limit_weight)
+                              limit_weight=self.limit_weight, risk=opts.risk)
 
         def objective(u, scenarios):
             g = feasible_gains(self.param, u, opts.budget, opts.bound_kind)
@@ -95,11 +98,12 @@ class Tuner:
         return scenario_batch(self.dist, self.setup.system, self.opts.seed, first,
                               self.opts.batch)
 
-    def mean_cost(self, g, seed_offset: int, batches: int) -> float:
-        """Mean cost over ``batches`` batches of the stream ``seed + seed_offset`` (batches
-        of the training size, so one compiled function serves every evaluation)."""
-        return float(np.mean([float(self.cost_of_gains(g, b))
-                              for b in self.batches(seed_offset, batches)]))
+    def set_cost(self, g, seed_offset: int, batches: int) -> float:
+        """The cost (the risk of the per-scenario costs, the mean by default) of the set made
+        of the first ``batches`` batches of the stream ``seed + seed_offset`` (batches of the
+        training size, so one compiled function serves every evaluation)."""
+        return self.opts.risk.of_values(np.concatenate(
+            [np.asarray(self.scenario_costs(g, b)) for b in self.batches(seed_offset, batches)]))
 
     def batches(self, seed_offset: int, count: int):
         """The first ``count`` batches (training size) of the stream ``seed + seed_offset``."""
@@ -112,13 +116,16 @@ class Tuner:
         u = self.param.raw(self.setup.system.gains)
         with jax.numpy_dtype_promotion("standard"):
             opt_state = self.optimizer.init(u)
-        return {"step": 0, "u": u, "opt_state": opt_state, "history": [],
-                "best_val": None, "best_u": u, "since_best": 0, "stopped_early": False}
+        # elapsed: wall time (s) at the end of each step, across resumes (not in the history,
+        # which a resumed run reproduces exactly)
+        return {"step": 0, "u": u, "opt_state": opt_state, "history": [], "elapsed": [],
+                "best_val": None, "best_u": u, "since_best": 0, "stopped_early": False,
+                "step_scale": 1.0}
 
     def save(self, state, path: Path):
         leaves = jax.tree_util.tree_leaves((state["u"], state["opt_state"], state["best_u"]))
-        meta = {k: state[k] for k in ("step", "history", "best_val", "since_best",
-                                      "stopped_early")}
+        meta = {k: state[k] for k in ("step", "history", "elapsed", "best_val", "since_best",
+                                      "stopped_early", "step_scale")}
         write_npz_atomic(path, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
                          **{f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)})
 
@@ -130,11 +137,14 @@ class Tuner:
         leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(treedef.num_leaves)]
         u, opt_state, best_u = jax.tree_util.tree_unflatten(treedef, leaves)
         meta = json.loads(bytes(data["meta"]).decode())
-        return {**meta, "u": u, "opt_state": opt_state, "best_u": best_u}
+        return {"elapsed": [], "step_scale": 1.0, **meta, "u": u, "opt_state": opt_state,
+                "best_u": best_u}
 
     # ------------------------------------------------------------------ the loop
     def run(self, state, checkpoint: Path | None = None, log=None):
         o = self.opts
+        before = state["elapsed"][-1] if state["elapsed"] else 0.0
+        t0 = time.perf_counter()
         while state["step"] < o.steps and not state["stopped_early"]:
             s = state["step"]
             g = self.gains(state["u"])
@@ -143,57 +153,37 @@ class Tuner:
                                            jax.tree_util.tree_leaves(grad))))
             row = {"step": s, **gain_columns(g), "loss": float(loss),
                    "grad_norm": grad_norm, "bound": self.bound(g), "val_loss": None}
-            if s % o.val_every == 0 or s == o.steps - 1:
-                val = self.mean_cost(g, VALIDATION_SEED_OFFSET, o.val_batches)
+            finite = bool(np.isfinite(float(loss)) and np.isfinite(grad_norm))
+            # gains at which a training scenario diverged are not validated (they must not
+            # become the best, which a diverged step returns to)
+            if finite and (s % o.val_every == 0 or s == o.steps - 1):
+                val = self.set_cost(g, VALIDATION_SEED_OFFSET, o.val_batches)
                 row["val_loss"] = val
                 if state["best_val"] is None or val < state["best_val"]:
                     state["best_val"], state["best_u"], state["since_best"] = val, state["u"], 0
                 else:
                     state["since_best"] += 1
                     state["stopped_early"] = state["since_best"] >= o.patience
-            # optax's bias correction mixes a Python float and an int32 count, which strict
-            # dtype promotion (e.g. under the test suite) rejects
-            with jax.numpy_dtype_promotion("standard"):
-                updates, state["opt_state"] = self.optimizer.update(grad, state["opt_state"],
-                                                                    state["u"])
-            state["u"] = optax.apply_updates(state["u"], updates)
+            if finite:
+                # optax's bias correction mixes a Python float and an int32 count, which
+                # strict dtype promotion (e.g. under the test suite) rejects
+                with jax.numpy_dtype_promotion("standard"):
+                    updates, state["opt_state"] = self.optimizer.update(
+                        grad, state["opt_state"], state["u"])
+                scale = state["step_scale"]     # Adam's step is linear in its learning rate
+                state["u"] = optax.apply_updates(state["u"], jax.tree_util.tree_map(
+                    lambda x: x * scale, updates))
+            else:
+                # A training scenario diverged at these gains (without a torque limit, gains
+                # that grow step by step reach the fixed grid's stability edge; measured on
+                # the no-limit task at step 10). Skipping the step would leave the iterate
+                # there for good: go back to the best validated gains, with half the step.
+                state["u"], state["step_scale"] = state["best_u"], state["step_scale"] / 2
             state["history"].append(row)
+            state["elapsed"].append(before + time.perf_counter() - t0)
             state["step"] = s + 1
             if log:
                 log(row, state)
             if checkpoint is not None:
                 self.save(state, checkpoint)
         return state
-
-    # ------------------------------------------------------------------ baseline
-    def random_search(self, candidates: int, key_seed: int, log=None):
-        """Gradient-free baseline: ``candidates`` random gains around the start
-        (``parametrize.perturbed_gains``: inside the same margins), each made to meet the same
-        budget and scored on the next training batch; returns (best score, best gains)."""
-        g0 = self.setup.system.gains
-        key = jax.random.PRNGKey(key_seed)
-        pool = []
-        for _ in range(candidates):
-            key, *subs = jax.random.split(key, len(RAW_NAMES) + 1)
-            eps = RawGains(**{n: jax.random.normal(k, jnp.shape(getattr(g0, n)), g0.k1.dtype)
-                              for n, k in zip(RAW_NAMES, subs)})
-            g = perturbed_gains(g0, eps)
-            if self.opts.budget is not None:
-                g = enforce_budget(g, self.opts.budget, self.opts.bound_kind)
-            pool.append(g)
-        # Score RANDOM_SEARCH_GROUP candidates per call (each on its own training batch): wider
-        # batches run faster on XLA CPU; the short last group is padded with repeats.
-        best = (float("inf"), None)
-        stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
-        for first in range(0, candidates, RANDOM_SEARCH_GROUP):
-            idx = list(range(first, min(first + RANDOM_SEARCH_GROUP, candidates)))
-            padded = idx + [idx[-1]] * (RANDOM_SEARCH_GROUP - len(idx))
-            scores = self.cost_of_gain_group(stack([pool[c] for c in padded]),
-                                             stack([self.train_batch(c) for c in padded]))
-            for c, score in zip(idx, np.asarray(scores)):
-                score = float(score)
-                if np.isfinite(score) and score < best[0]:
-                    best = (score, pool[c])
-                if log:
-                    log(c, candidates, score, best[0])
-        return best

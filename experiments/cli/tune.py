@@ -47,9 +47,26 @@ def add_arguments(p):
     p.add_argument("--held-out", type=int, default=D.held_out,
                    help=f"held-out batches ({D.held_out})")
     p.add_argument("--baseline", type=int, default=D.baseline,
-                   help="random-search candidates (default: 4 per gradient step)")
+                   help="random-search candidates (default: as many as the gradient run's "
+                        "wall time allows; 0: no random search)")
+    p.add_argument("--baselines", type=_names, default=D.baselines,
+                   help="gradient-free methods run for the gradient run's wall time, comma-"
+                        f"separated, or none ({','.join(D.baselines)})")
+    p.add_argument("--baseline-seconds", type=float, default=D.baseline_seconds,
+                   help="wall time of each baseline, s (default: the gradient run's, "
+                        "compilation included)")
+    p.add_argument("--risk", default=D.risk,
+                   help="the objective over scenarios: mean, or cvar:A, the mean of the "
+                        f"worst 1 - A of them ({D.risk})")
+    p.add_argument("--verify", type=int, default=D.verify,
+                   help="held-out Monte Carlo scenarios run with the starting and the tuned "
+                        f"gains ({D.verify}; 0: none)")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return () if text == "none" else tuple(n for n in text.split(",") if n)
 
 
 def run(args) -> int:
