@@ -299,7 +299,7 @@ def test_verification_runs_the_held_out_monte_carlo_on_the_tuned_plant(tuned):
 
 @pytest.mark.slow
 def test_cma_es_keeps_every_candidate_feasible_and_improves_its_batch_cost(tuned):
-    """CMA-ES in the tuner's parametrization for a few seconds: every generation's mean meets
+    """CMA-ES in the tuner's parametrization for 4 generations: every generation's mean meets
     the budget and the fixed-time conditions, evaluations come in whole generations, and the
     answer's training cost on the batches it saw is below the start's (CMA-ES that does
     nothing, or searches the wrong space, fails)."""
@@ -307,8 +307,8 @@ def test_cma_es_keeps_every_candidate_feasible_and_improves_its_batch_cost(tuned
     from ftsmc_tuning.study import build_tuner, resolved_config
 
     tuner, budget = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
-    r = blackbox.cma_es(tuner, seconds=8.0, seed=3)
-    assert r.evaluations % blackbox.CMA_POPULATION == 0 and r.evaluations >= 16
+    r = blackbox.cma_es(tuner, seconds=None, seed=3, generations=4)
+    assert r.evaluations == 4 * blackbox.CMA_POPULATION and len(r.snapshots) == 4
     for snap in r.snapshots:
         g = snap.gains
         assert tuner.bound(g) <= budget * (1 + 1e-12)

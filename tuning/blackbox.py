@@ -65,10 +65,15 @@ def _stack(items):
     return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
 
 
-def cma_es(tuner, seconds: float, seed: int, popsize: int = CMA_POPULATION,
-           sigma0: float = CMA_SIGMA0, log=None) -> SearchResult:
-    """CMA-ES for ``seconds`` of wall time (the generation under way is finished)."""
+def cma_es(tuner, seconds: float | None, seed: int, popsize: int = CMA_POPULATION,
+           sigma0: float = CMA_SIGMA0, generations: int | None = None,
+           log=None) -> SearchResult:
+    """CMA-ES for ``seconds`` of wall time (the generation under way is finished) and/or at
+    most ``generations`` generations (a run whose length does not depend on the machine)."""
     import cma      # a dependency of the project; imported here, where it is used
+
+    if seconds is None and generations is None:
+        raise ValueError("cma_es: give seconds or generations")
 
     u0 = tuner.param.raw(tuner.setup.system.gains)
     x0, unravel = jax.flatten_util.ravel_pytree(u0)
@@ -80,7 +85,8 @@ def cma_es(tuner, seconds: float, seed: int, popsize: int = CMA_POPULATION,
     def gains_of(x):
         return tuner.gains(unravel(jnp.asarray(x, x0.dtype)))
 
-    while time.perf_counter() - start < seconds:
+    while (generations is None or gen < generations) and \
+            (seconds is None or time.perf_counter() - start < seconds):
         xs = es.ask()
         scores = np.asarray(tuner.cost_of_candidates(_stack([gains_of(x) for x in xs]),
                                                      tuner.train_batch(gen)), np.float64)
@@ -93,7 +99,7 @@ def cma_es(tuner, seconds: float, seed: int, popsize: int = CMA_POPULATION,
             log(f"  CMA-ES generation {gen}: best of batch {np.nanmin(scores):.4g} "
                 f"({elapsed:.0f} s)")
     if not snaps:
-        raise ValueError("seconds: CMA-ES needs a positive time budget")
+        raise ValueError("cma_es: needs a positive budget")
     return SearchResult("cma_es", snaps[-1].gains, gen * popsize, snaps[-1].elapsed_s,
                         tuple(snaps))
 
