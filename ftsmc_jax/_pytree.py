@@ -25,6 +25,11 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
     return wrap if cls is None else wrap(cls)
 
 
+def tree_stack(trees):
+    """Stack a list of pytrees of one structure into one (a new leading axis on every leaf)."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+
+
 def tree_select(flag, new, old):
     """``new`` where ``flag`` else ``old``, leaf by leaf (a masked update inside a loop)."""
     return jax.tree_util.tree_map(lambda a, b: jnp.where(flag, a, b), new, old)

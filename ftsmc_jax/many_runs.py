@@ -13,9 +13,9 @@ import threading
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._pytree import tree_stack
 from .builders import Setup, build_setup
 from .closed_loop import Outputs
 from .simulator import simulator
@@ -60,8 +60,8 @@ def group_runs(configs: dict) -> list[list[tuple[str, Setup]]]:
 
 def _run_group(members, save, on_progress):
     setups = [s for _, s in members]
-    system = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[s.system for s in setups])
-    scenario = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[s.scenario for s in setups])
+    system = tree_stack([s.system for s in setups])
+    scenario = tree_stack([s.scenario for s in setups])
     first = setups[0]
     sim = simulator(first, save=save, progress=on_progress, progress_updates=20)
     result = jax.block_until_ready(jax.jit(jax.vmap(sim))(system, scenario))

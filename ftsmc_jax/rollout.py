@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ._pytree import pytree_dataclass, tree_select
+from ._pytree import pytree_dataclass, tree_select, tree_stack
 from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
 from .grid import TimeGrid
 from .metrics import MetricConfig, Metrics, metrics_finalize, metrics_init, metrics_update
@@ -150,7 +150,7 @@ def batch_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig()
 
 def stack_scenarios(scenarios) -> Scenario:
     """Stack a list of scenarios into one batched scenario (leading axis)."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *scenarios)
+    return tree_stack(scenarios)
 
 
 def tracking_cost(run, system: System, scenario: Scenario):

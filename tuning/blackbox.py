@@ -28,6 +28,8 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 
+from ftsmc_jax._pytree import tree_stack
+
 from .parametrize import EXPONENTS, K_NAMES, RawGains, enforce_budget, perturbed_gains
 
 #: random-search candidates scored together in one vmapped call
@@ -61,10 +63,6 @@ class SearchResult:
     snapshots: tuple            # of Snapshot, in time order, the last one the answer
 
 
-def _stack(items):
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *items)
-
-
 def cma_es(tuner, seconds: float | None, seed: int, popsize: int = CMA_POPULATION,
            sigma0: float = CMA_SIGMA0, generations: int | None = None,
            log=None) -> SearchResult:
@@ -79,7 +77,7 @@ def cma_es(tuner, seconds: float | None, seed: int, popsize: int = CMA_POPULATIO
     x0, unravel = jax.flatten_util.ravel_pytree(u0)
     es = cma.CMAEvolutionStrategy(np.asarray(x0, np.float64), sigma0,
                                   {"popsize": popsize, "seed": seed + 1, "verbose": -9})
-    per_eval = tuner.opts.batch * float(tuner.setup.grid.t_final)
+    per_eval = tuner.trajectory_seconds_per_evaluation
     start, gen, snaps = time.perf_counter(), 0, []
 
     def gains_of(x):
@@ -88,7 +86,7 @@ def cma_es(tuner, seconds: float | None, seed: int, popsize: int = CMA_POPULATIO
     while (generations is None or gen < generations) and \
             (seconds is None or time.perf_counter() - start < seconds):
         xs = es.ask()
-        scores = np.asarray(tuner.cost_of_candidates(_stack([gains_of(x) for x in xs]),
+        scores = np.asarray(tuner.cost_of_candidates(tree_stack([gains_of(x) for x in xs]),
                                                      tuner.train_batch(gen)), np.float64)
         es.tell(xs, np.where(np.isfinite(scores), scores, _WORST).tolist())
         gen += 1
@@ -129,7 +127,7 @@ def random_search(tuner, key_seed: int, *, candidates: int | None = None,
     if (candidates is None) == (seconds is None):
         raise ValueError("random_search: give candidates or seconds")
     pool = random_candidates(tuner, key_seed)
-    per_eval = tuner.opts.batch * float(tuner.setup.grid.t_final)
+    per_eval = tuner.trajectory_seconds_per_evaluation
     start, done, best, snaps = time.perf_counter(), 0, (float("inf"), None), []
     while (done < candidates) if candidates is not None else \
             (time.perf_counter() - start < seconds):
@@ -140,7 +138,7 @@ def random_search(tuner, key_seed: int, *, candidates: int | None = None,
         padded = idx + [idx[-1]] * (RANDOM_SEARCH_GROUP - count)
         members = group + [group[-1]] * (RANDOM_SEARCH_GROUP - count)
         scores = np.asarray(tuner.cost_of_gain_group(
-            _stack(members), _stack([tuner.train_batch(c) for c in padded])))
+            tree_stack(members), tree_stack([tuner.train_batch(c) for c in padded])))
         for c, g, score in zip(idx, group, scores[:count]):
             if np.isfinite(score) and float(score) < best[0]:
                 best = (float(score), g)

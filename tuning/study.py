@@ -299,7 +299,7 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
 def gradient_search(tuner, state, g_tuned) -> SearchResult:
     """The gradient run as a search: a snapshot at every validation, holding the gains
     validated best so far (what the run would answer if stopped there)."""
-    per_eval = tuner.opts.batch * float(tuner.setup.grid.t_final)
+    per_eval = tuner.trajectory_seconds_per_evaluation
     like, snaps, best = tuner.setup.system.gains, [], None
     for row, elapsed in zip(state["history"], state["elapsed"]):
         if row["val_loss"] is not None and (best is None or row["val_loss"] < best["val_loss"]):
@@ -336,12 +336,9 @@ def run_baselines(tuner, spec: TuneSpec, seconds: float, log) -> dict:
 def held_out_curve(tuner, result: SearchResult, held_out: int, initial: float) -> list[dict]:
     """The held-out cost at ``CURVE_POINTS`` of the search's snapshots (the last one is the
     answer), after the start (time 0: the starting gains, whose cost is ``initial``)."""
-    points = list(blackbox.thin(result.snapshots, CURVE_POINTS))
-    if not points or points[-1].gains is not result.gains:
-        points.append(Snapshot(points[-1].elapsed_s if points else 0.0,
-                               points[-1].evaluations if points else 0,
-                               points[-1].trajectory_seconds if points else 0.0,
-                               result.gains))
+    # every search's last snapshot holds its answer; one without any holds only the answer
+    points = list(blackbox.thin(result.snapshots, CURVE_POINTS)) or [
+        Snapshot(0.0, 0, 0.0, result.gains)]
     return [{"wall_time_s": 0.0, "evaluations": 0, "trajectory_seconds": 0.0,
              "held_out_cost": initial}] + [
         {"wall_time_s": p.elapsed_s, "evaluations": p.evaluations,

@@ -87,6 +87,11 @@ class Tuner:
         self.optimizer = make_optimizer(opts)
 
     # ------------------------------------------------------------------ pieces
+    @property
+    def trajectory_seconds_per_evaluation(self) -> float:
+        """Simulated time of one evaluation (a batch of scenarios over the horizon)."""
+        return self.opts.batch * float(self.setup.grid.t_final)
+
     def gains(self, u):
         return feasible_gains(self.param, u, self.opts.budget, self.opts.bound_kind)
 

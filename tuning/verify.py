@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ftsmc_jax._output import write_text_atomic
 from ftsmc_jax.config import to_toml
 from ftsmc_jax.montecarlo import MonteCarloSpec, run_montecarlo
 from ftsmc_jax.stats import describe, wilson_interval
@@ -50,7 +51,7 @@ def verify(spec, configs: dict, out: Path, n: int, log=None) -> dict:
         folder = out / "verify" / name
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / "config.toml"
-        path.write_text(to_toml(cfg))
+        write_text_atomic(path, to_toml(cfg))
         if log:
             log(f"  verification: {n} held-out scenarios, {name} gains")
         run_montecarlo(verification_spec(spec, path, n), folder, log=None)
