@@ -57,7 +57,7 @@ from ._pytree import pytree_dataclass, tree_select
 from .closed_loop import Scenario, System, closed_loop_rhs, initial_state
 from .metrics import (MetricConfig, metrics_finalize, metrics_init, metrics_update_interval)
 from .rollout import Rollout, Trajectory
-from .surface_chart import enter_chart
+from .surface_chart import enter_chart, run_chart
 
 # Dormand and Prince (1980), RK5(4)7M; b of order 5 (FSAL: the 7th stage is f(t + h, y1)).
 _C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
@@ -200,32 +200,34 @@ _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
 _PACE_GRACE = 10
 
 
-def make_adaptive_simulator(t_final: float, save_every: float,
-                            metric_config: MetricConfig = MetricConfig(),
-                            tolerances: Tolerances = Tolerances(), *, save: bool = False,
-                            differentiable: bool = False, replay: bool = False):
-    """A pure ``run(system, scenario) -> Rollout`` integrated with error control (module
-    docstring). The Rollout's ``steps`` holds the :class:`StepStatistics`.
+class AdaptiveLoop(NamedTuple):
+    """The error-controlled loop of one trajectory in pieces, each a pure function:
+    ``start(system, scenario) -> carry``; ``attempt(system, scenario, carry, decision=None)
+    -> (carry, (h, accept))``, one step attempt; ``going(carry)``, whether the trajectory
+    needs more attempts; ``finish(system, scenario, carry, samples=None) -> Rollout``.
+    ``make_adaptive_simulator`` runs them in a loop per trajectory; a study can also stream
+    several scenarios through one lane (``ftsmc_jax.lane_queue``)."""
 
-    ``differentiable``: the scan over ``max_steps`` attempts; its StepStatistics also hold the
-    ``decisions`` taken, ``(h, accept)`` per attempt. ``replay``: ``run(system, scenario,
-    decisions)`` takes exactly those steps instead of choosing them: the function whose
-    derivative the differentiable loop computes (the decisions held constant), so that a
-    finite difference can check it."""
+    start: object
+    attempt: object
+    going: object
+    finish: object
+
+
+def adaptive_loop(t_final: float, save_every: float,
+                  metric_config: MetricConfig = MetricConfig(),
+                  tolerances: Tolerances = Tolerances(), *, save: bool = False,
+                  buffered: bool = False) -> AdaptiveLoop:
+    """The pieces of the loop (:class:`AdaptiveLoop`); ``buffered``: samples in a buffer
+    carried by the loop (the scan of the differentiable loop) rather than one slot."""
     steady_start = metric_config.steady_start(t_final)
     n_samples = int(round(t_final / save_every)) + 1
     tol = tolerances
-    buffered = differentiable or replay     # samples in a buffer carried by the scan
 
-    def run(system: System, scenario: Scenario, replayed=None) -> Rollout:
-        if replay and replayed is None:
-            raise TypeError("a replaying simulator needs the decisions to replay")
-        x0 = initial_state(system, scenario)
-        dtype = scenario.q0.dtype
+    def frame(system: System, scenario: Scenario):
+        """The plain loop ``f``, whether it runs first-same-as-last, and the coordinates the
+        run carries: ``(rhs, enter, leave)``."""
         f = lambda t, x: closed_loop_rhs(system, scenario, t, x)  # noqa: E731
-        zero_t = jnp.zeros((), dtype)
-        t_end = jnp.asarray(t_final, dtype)
-        h_max = jnp.asarray(save_every, dtype)
         chart = system.controller.uses_surface_chart
         # FSAL: the last stage of an accepted step is the first of the next, which holds when
         # the next step is taken in the same coordinates. Without a torque limit the chart is
@@ -234,88 +236,17 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         # follows the clipping at each step's start and the first stage is recomputed.
         fsal = not (chart and system.torque_limited)
         if chart and fsal:
-            rhs_run, y_start, leave_run = enter_chart(system, scenario, zero_t, x0)
-        else:
-            rhs_run, y_start, leave_run = f, x0, (lambda t1, y1: y1)
+            return f, fsal, run_chart(system, scenario)
+        same = lambda t, x: x  # noqa: E731
+        return f, fsal, (f, same, same)
+
+    def start(system: System, scenario: Scenario) -> _Carry:
+        x0 = initial_state(system, scenario)
+        dtype = scenario.q0.dtype
+        zero_t = jnp.zeros((), dtype)
+        _, _, (rhs_run, enter_run, _) = frame(system, scenario)
+        y_start = enter_run(zero_t, x0)
         k_start, out0 = rhs_run(zero_t, y_start)
-
-        def attempt(carry: _Carry, decision=None):
-            (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
-             mark, halted) = carry
-            h = jnp.minimum(jnp.minimum(h_prop, h_max), t_end - t)
-            if decision is not None:
-                h = decision[0]
-            if fsal:
-                rhs, y, leave, k1, out_start = rhs_run, y_c, leave_run, k1_c, out_c
-            else:
-                rhs, y, leave = enter_chart(system, scenario, t, y_c)
-                k1, out_start = rhs(t, y)
-            y1, err, ks, out_end = dopri5_step(rhs, t, y, h, k1)
-            norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
-            finite = jnp.isfinite(norm)
-            at_floor = h <= tol.h_min
-            accept = (finite & (norm <= 1.0)) | at_floor
-            if decision is not None:
-                accept = decision[1]
-            # PI proposal after an accepted step; a plain shrink after a rejected one
-            safe_norm = jnp.where(finite, jnp.maximum(norm, 1e-10), 1e10)
-            grow = tol.safety * safe_norm ** (-tol.beta1) * norm_prev ** tol.beta2
-            shrink = tol.safety * safe_norm ** (-1 / 5)
-            factor = jnp.clip(jnp.where(accept, grow, jnp.minimum(shrink, 1.0)),
-                              tol.factor_min, tol.factor_max)
-            h_next = jnp.maximum(h * factor, tol.h_min)
-            t1 = t + h
-            new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
-                                              out_start, out_end, y1)
-            new_stats = StepStatistics(
-                accepted=stats.accepted + 1, rejected=stats.rejected,
-                max_error_norm=jnp.maximum(stats.max_error_norm, jnp.where(finite, norm,
-                                                                           jnp.inf)),
-                min_step=jnp.minimum(stats.min_step, h),
-                stalled=stats.stalled,
-                inaccurate=stats.inaccurate | (at_floor & ~(finite & (norm <= 1.0))))
-            active = (t < t_end) & ~halted
-            take = active & accept
-            new_samples, new_k = samples, k_next
-            if save:
-                # at most one sample per accepted step (h <= save_every), from its dense output
-                ts = k_next.astype(dtype) * save_every
-                write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
-                out_s = rhs(ts, dense_output(y, y1, ks, h, jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
-                if buffered:
-                    # one entry of the buffer is written (not a select over all of it)
-                    idx = jnp.minimum(k_next, n_samples - 1)
-                    new_samples = jax.tree_util.tree_map(
-                        lambda buf, v: buf.at[idx].set(jnp.where(write, v, buf[idx])),
-                        samples, out_s)
-                else:
-                    new_samples = tree_select(write, out_s, samples)
-                new_k = k_next + write.astype(k_next.dtype)
-            t_out = jnp.where(take, jnp.where(t_end - t1 <= 1e-12 * t_final, t_end, t1), t)
-            y_next = y1 if fsal else leave(t1, y1)
-            # the pace check (module docstring): at the end of each window of attempts
-            t_mark, tries_mark = mark
-            tries1 = tries + active.astype(tries.dtype)
-            window_done = active & (tries1 - tries_mark >= _PACE_WINDOW)
-            pace = (t_out - t_mark) / (tries1 - tries_mark).astype(dtype)
-            budget = jnp.minimum(tol.max_steps - tries1, _PACE_GRACE * _PACE_WINDOW)
-            stall = window_done & (pace < _STALL_PACE) & (
-                (t_end - t_out) > pace * budget.astype(dtype))
-            mark = (jnp.where(window_done, t_out, t_mark),
-                    jnp.where(window_done, tries1, tries_mark))
-            stats_out = tree_select(take, new_stats, stats.replace(
-                rejected=stats.rejected + (active & ~accept).astype(stats.rejected.dtype)))
-            stats_out = stats_out.replace(stalled=stats_out.stalled | stall,
-                                          inaccurate=stats_out.inaccurate | stall)
-            carry_out = _Carry(t_out, tree_select(take, y_next, y_c),
-                               tree_select(take, ks[6], k1_c) if fsal else k1_c,
-                               tree_select(take, out_end, out_c) if fsal else out_c,
-                               jnp.where(active, h_next, h_prop),
-                               jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
-                               tree_select(take, new_acc, acc), stats_out, new_samples, new_k,
-                               tries1, mark, halted | stall)
-            return carry_out, (h, accept)
-
         zero_i = jnp.zeros((), jnp.int32)
         stats0 = StepStatistics(accepted=zero_i, rejected=zero_i,
                                 max_error_norm=jnp.zeros((), dtype),
@@ -329,47 +260,161 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         elif save:
             samples0 = out0            # the slot of the sample being waited for
         # without FSAL the carried first stage is unused (recomputed in each attempt's chart)
-        carry = _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
-                       jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                       jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
-        decisions = None
-        going = lambda c: (c.t < t_end) & ~c.halted & (c.tries < tol.max_steps)  # noqa: E731
-        if differentiable or replay:
-            body = jax.checkpoint(attempt)
-            carry, decisions = jax.lax.scan(body, carry, replayed, length=tol.max_steps)
-        elif save:
-            # one while loop per sample interval, the sample a scan output: under vmap a
-            # buffer written at a per-lane index inside one while loop is copied at every
-            # attempt (measured: 25x slower over 8 s, growing with t_final)
-            def interval(c, k):
-                c = jax.lax.while_loop(lambda c: going(c) & (c.k_next <= k),
-                                       lambda c: attempt(c)[0], c)
-                sample = jax.tree_util.tree_map(
-                    lambda v: jnp.where(c.k_next > k, v, jnp.nan).astype(v.dtype), c.samples)
-                return c, sample
-            carry, later = jax.lax.scan(interval, carry,
-                                        jnp.arange(1, n_samples, dtype=jnp.int32))
-            carry = jax.lax.while_loop(going, lambda c: attempt(c)[0], carry)   # any rest
-            samples = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
-                                             out0, later)
+        return _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
+                      jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
+                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
+
+    def attempt(system: System, scenario: Scenario, carry: _Carry, decision=None):
+        (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
+         mark, halted) = carry
+        dtype = t.dtype
+        t_end = jnp.asarray(t_final, dtype)
+        h = jnp.minimum(jnp.minimum(h_prop, jnp.asarray(save_every, dtype)), t_end - t)
+        if decision is not None:
+            h = decision[0]
+        _, fsal, (rhs_run, _, leave_run) = frame(system, scenario)
+        if fsal:
+            rhs, y, leave, k1, out_start = rhs_run, y_c, leave_run, k1_c, out_c
         else:
-            carry = jax.lax.while_loop(going, lambda c: attempt(c)[0], carry)
-        if save and buffered:
-            samples = carry.samples
+            rhs, y, leave = enter_chart(system, scenario, t, y_c)
+            k1, out_start = rhs(t, y)
+        y1, err, ks, out_end = dopri5_step(rhs, t, y, h, k1)
+        norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
+        finite = jnp.isfinite(norm)
+        at_floor = h <= tol.h_min
+        accept = (finite & (norm <= 1.0)) | at_floor
+        if decision is not None:
+            accept = decision[1]
+        # PI proposal after an accepted step; a plain shrink after a rejected one
+        safe_norm = jnp.where(finite, jnp.maximum(norm, 1e-10), 1e10)
+        grow = tol.safety * safe_norm ** (-tol.beta1) * norm_prev ** tol.beta2
+        shrink = tol.safety * safe_norm ** (-1 / 5)
+        factor = jnp.clip(jnp.where(accept, grow, jnp.minimum(shrink, 1.0)),
+                          tol.factor_min, tol.factor_max)
+        h_next = jnp.maximum(h * factor, tol.h_min)
+        t1 = t + h
+        new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
+                                          out_start, out_end, y1)
+        new_stats = StepStatistics(
+            accepted=stats.accepted + 1, rejected=stats.rejected,
+            max_error_norm=jnp.maximum(stats.max_error_norm, jnp.where(finite, norm,
+                                                                       jnp.inf)),
+            min_step=jnp.minimum(stats.min_step, h),
+            stalled=stats.stalled,
+            inaccurate=stats.inaccurate | (at_floor & ~(finite & (norm <= 1.0))))
+        active = (t < t_end) & ~halted
+        take = active & accept
+        new_samples, new_k = samples, k_next
+        if save:
+            # at most one sample per accepted step (h <= save_every), from its dense output
+            ts = k_next.astype(dtype) * save_every
+            write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
+            out_s = rhs(ts, dense_output(y, y1, ks, h, jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
+            if buffered:
+                # one entry of the buffer is written (not a select over all of it)
+                idx = jnp.minimum(k_next, n_samples - 1)
+                new_samples = jax.tree_util.tree_map(
+                    lambda buf, v: buf.at[idx].set(jnp.where(write, v, buf[idx])),
+                    samples, out_s)
+            else:
+                new_samples = tree_select(write, out_s, samples)
+            new_k = k_next + write.astype(k_next.dtype)
+        t_out = jnp.where(take, jnp.where(t_end - t1 <= 1e-12 * t_final, t_end, t1), t)
+        y_next = y1 if fsal else leave(t1, y1)
+        # the pace check (module docstring): at the end of each window of attempts
+        t_mark, tries_mark = mark
+        tries1 = tries + active.astype(tries.dtype)
+        window_done = active & (tries1 - tries_mark >= _PACE_WINDOW)
+        pace = (t_out - t_mark) / (tries1 - tries_mark).astype(dtype)
+        budget = jnp.minimum(tol.max_steps - tries1, _PACE_GRACE * _PACE_WINDOW)
+        stall = window_done & (pace < _STALL_PACE) & (
+            (t_end - t_out) > pace * budget.astype(dtype))
+        mark = (jnp.where(window_done, t_out, t_mark),
+                jnp.where(window_done, tries1, tries_mark))
+        stats_out = tree_select(take, new_stats, stats.replace(
+            rejected=stats.rejected + (active & ~accept).astype(stats.rejected.dtype)))
+        stats_out = stats_out.replace(stalled=stats_out.stalled | stall,
+                                      inaccurate=stats_out.inaccurate | stall)
+        carry_out = _Carry(t_out, tree_select(take, y_next, y_c),
+                           tree_select(take, ks[6], k1_c) if fsal else k1_c,
+                           tree_select(take, out_end, out_c) if fsal else out_c,
+                           jnp.where(active, h_next, h_prop),
+                           jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
+                           tree_select(take, new_acc, acc), stats_out, new_samples, new_k,
+                           tries1, mark, halted | stall)
+        return carry_out, (h, accept)
+
+    def going(c: _Carry):
+        return (c.t < jnp.asarray(t_final, c.t.dtype)) & ~c.halted & (c.tries < tol.max_steps)
+
+    def finish(system: System, scenario: Scenario, carry: _Carry, samples=None) -> Rollout:
+        f, fsal, (_, _, leave_run) = frame(system, scenario)
         t, y, acc, stats = carry.t, carry.y, carry.acc, carry.stats
         x = leave_run(t, y) if fsal else y
-        stats = stats.replace(inaccurate=stats.inaccurate | (t < t_end))
+        stats = stats.replace(inaccurate=stats.inaccurate | (t < jnp.asarray(t_final, t.dtype)))
         _, out_final = f(t, x)
         acc = acc.replace(finite=acc.finite & jnp.all(jnp.isfinite(out_final.q))
                           & jnp.all(jnp.isfinite(out_final.tau)))
         metrics = metrics_finalize(acc, steady_start, t_final)
         trajectory = None
         if save:
-            times = jnp.arange(n_samples, dtype=dtype) * save_every
+            times = jnp.arange(n_samples, dtype=t.dtype) * save_every
             trajectory = Trajectory(t=times, outputs=samples)
-        if differentiable and not replay:
-            stats = stats.replace(decisions=decisions)
         return Rollout(metrics=metrics, final_state=x, trajectory=trajectory, steps=stats)
+
+    return AdaptiveLoop(start, attempt, going, finish)
+
+
+def make_adaptive_simulator(t_final: float, save_every: float,
+                            metric_config: MetricConfig = MetricConfig(),
+                            tolerances: Tolerances = Tolerances(), *, save: bool = False,
+                            differentiable: bool = False, replay: bool = False):
+    """A pure ``run(system, scenario) -> Rollout`` integrated with error control (module
+    docstring). The Rollout's ``steps`` holds the :class:`StepStatistics`.
+
+    ``differentiable``: the scan over ``max_steps`` attempts; its StepStatistics also hold the
+    ``decisions`` taken, ``(h, accept)`` per attempt. ``replay``: ``run(system, scenario,
+    decisions)`` takes exactly those steps instead of choosing them: the function whose
+    derivative the differentiable loop computes (the decisions held constant), so that a
+    finite difference can check it."""
+    n_samples = int(round(t_final / save_every)) + 1
+    buffered = differentiable or replay     # samples in a buffer carried by the scan
+    loop = adaptive_loop(t_final, save_every, metric_config, tolerances, save=save,
+                         buffered=buffered)
+    tol = tolerances
+
+    def run(system: System, scenario: Scenario, replayed=None) -> Rollout:
+        if replay and replayed is None:
+            raise TypeError("a replaying simulator needs the decisions to replay")
+        carry = loop.start(system, scenario)
+        out0 = carry.out
+        step = lambda c: loop.attempt(system, scenario, c)[0]  # noqa: E731
+        decisions, samples = None, None
+        if differentiable or replay:
+            body = jax.checkpoint(lambda c, d: loop.attempt(system, scenario, c, d))
+            carry, decisions = jax.lax.scan(body, carry, replayed, length=tol.max_steps)
+        elif save:
+            # one while loop per sample interval, the sample a scan output: under vmap a
+            # buffer written at a per-lane index inside one while loop is copied at every
+            # attempt (measured: 25x slower over 8 s, growing with t_final)
+            def interval(c, k):
+                c = jax.lax.while_loop(lambda c: loop.going(c) & (c.k_next <= k), step, c)
+                sample = jax.tree_util.tree_map(
+                    lambda v: jnp.where(c.k_next > k, v, jnp.nan).astype(v.dtype), c.samples)
+                return c, sample
+            carry, later = jax.lax.scan(interval, carry,
+                                        jnp.arange(1, n_samples, dtype=jnp.int32))
+            carry = jax.lax.while_loop(loop.going, step, carry)   # any rest
+            samples = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                             out0, later)
+        else:
+            carry = jax.lax.while_loop(loop.going, step, carry)
+        if save and buffered:
+            samples = carry.samples
+        rollout = loop.finish(system, scenario, carry, samples)
+        if differentiable and not replay:
+            rollout = rollout.replace(steps=rollout.steps.replace(decisions=decisions))
+        return rollout
 
     return run
 

@@ -42,7 +42,8 @@ from .config import ConfigError
 from .closed_loop import Outputs
 from .forces import FAMILIES
 from .metrics import METRIC_NAMES
-from .simulator import simulator
+from .lane_queue import queue_runner
+from .simulator import adaptive_pieces, is_adaptive, simulator
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .stats import describe, wilson_interval
 
@@ -53,6 +54,10 @@ MANIFEST = "manifest.json"
 # The widest slice of scenarios one compiled call evaluates. Up to 1024 lanes every lane's
 # result was found independent of the batch size; a 4096-lane batch compiles differently.
 MAX_LANES = 1024
+# Under error control a slice's scenarios stream through this many lanes
+# (``ftsmc_jax.lane_queue``): measured on 1024 scenarios x 0.25 s, against all 1024 lanes at
+# once, 256 lanes 1.73x, 128 1.95x, 64 2.09x, 32 1.91x, 16 1.56x faster.
+QUEUE_LANES = 64
 # What the size check assumes: a float in scenarios.csv as ``repr`` text and a comma (about
 # 25 bytes), and in memory or in a chunk file as 8 bytes.
 TEXT_BYTES_PER_VALUE = 25
@@ -232,9 +237,11 @@ def slice_indices(w: int, lanes: int, n: int) -> np.ndarray:
 class StudyRunner:
     """The engine of one study in one output folder: compiled slice evaluation sharded over
     local devices, atomic chunk files, and the merge into ``scenarios.csv`` /
-    ``summary.json``. ``max_lanes`` is the widest slice (tests use narrow ones)."""
+    ``summary.json``. ``max_lanes`` is the widest slice, ``queue_lanes`` the lanes its
+    scenarios stream through under error control (tests use narrow ones)."""
 
-    def __init__(self, cfg: dict, spec: MonteCarloSpec, out_dir, max_lanes: int = MAX_LANES):
+    def __init__(self, cfg: dict, spec: MonteCarloSpec, out_dir, max_lanes: int = MAX_LANES,
+                 queue_lanes: int = QUEUE_LANES):
         self.cfg = cfg
         self.setup = build_setup(cfg)
         self.n, self.seed, self.chunk = spec.n, spec.seed, spec.chunk
@@ -249,13 +256,23 @@ class StudyRunner:
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self.lanes = lane_count(self.n, max_lanes)
+        self.queue_lanes = queue_lanes
         self.already_done = sum(self._chunk_path(c).exists() for c in range(self.n_chunks))
         self._compiled = {}
 
     # ------------------------------------------------------------------ evaluation
     def _study_fn(self, save=False):
-        sim = simulator(self.setup, save=save)
         dist, seed = self.dist, self.seed
+        if not save and is_adaptive(self.setup):
+            run = queue_runner(adaptive_pieces(self.setup), self.queue_lanes)
+
+            def streamed(system, indices):
+                scenarios, draws = jax.vmap(
+                    lambda i: draw_scenario(dist, system, seed, i))(indices)
+                return draws, run(system, scenarios)
+
+            return jax.jit(streamed)
+        sim = simulator(self.setup, save=save)
 
         def one(system, index):
             scenario, draw = draw_scenario(dist, system, seed, index)
@@ -269,8 +286,10 @@ class StudyRunner:
     def evaluate(self, start: int, stop: int) -> dict:
         """Draws and metrics (dicts of numpy arrays) of the scenarios ``start .. stop - 1``.
 
-        Scenario ``i`` is always computed in lane ``i % lanes`` of slice ``i // lanes``, and
-        a slice always holds the same indices (:func:`slice_indices`), whatever the chunk:
+        Scenario ``i`` is always computed in slice ``i // lanes`` (on the fixed grid in its
+        lane ``i % lanes``; under error control in the lane of the slice's queue that takes
+        it), and a slice always holds the same indices (:func:`slice_indices`), whatever the
+        chunk:
         XLA CPU's results depend in the last bits on a lane's position, so a chunk that is
         not made of whole slices evaluates every slice it overlaps and keeps its own lanes.
         The compiled shape (``lanes``) depends on ``n`` only, never on the chunk size or the

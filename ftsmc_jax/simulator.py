@@ -6,7 +6,7 @@ instead of choosing themselves.
 """
 from __future__ import annotations
 
-from .adaptive import make_adaptive_simulator, tolerances_from_config
+from .adaptive import AdaptiveLoop, adaptive_loop, make_adaptive_simulator, tolerances_from_config
 from .builders import Setup
 from .rollout import make_simulator
 
@@ -36,3 +36,14 @@ def simulator(setup: Setup, *, save: bool = False, checkpoint: bool = False, pro
                                        differentiable=checkpoint)
     return make_simulator(setup.grid, metrics, save=save, checkpoint=checkpoint,
                           progress=progress, progress_updates=progress_updates)
+
+
+def adaptive_pieces(setup: Setup, metric_config=None) -> AdaptiveLoop:
+    """The metrics-only error-controlled loop of ``setup`` in pieces (for
+    ``ftsmc_jax.lane_queue``); ``setup`` must ask for error control."""
+    if not is_adaptive(setup):
+        raise ValueError("the fixed grid has no per-trajectory loop to stream")
+    sim = setup.config["simulation"]
+    return adaptive_loop(setup.grid.t_final, sim["save_every"],
+                         metric_config or setup.metric_config,
+                         tolerances_from_config(setup.config))

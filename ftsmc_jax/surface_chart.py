@@ -86,6 +86,31 @@ def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
     return dx.replace(dq=dp), out
 
 
+def chart_maps(system: System, scenario: Scenario, gamma):
+    """The loop in the chart ``gamma`` (``chart_gamma``): ``(rhs, enter, leave)`` with
+    ``rhs(t, y)`` the loop in the chart, ``enter(t, x)`` a plain state in it and ``leave(t, y)``
+    a chart state back in plain coordinates."""
+    def rhs(s, v):
+        return chart_rhs(system, scenario, gamma, s, v)
+
+    def enter(t, x):
+        return x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
+
+    def leave(t1, y1):
+        return y1.replace(dq=y1.dq - chart_offset(system, t1, y1.q, gamma))
+
+    return rhs, enter, leave
+
+
+def run_chart(system: System, scenario: Scenario):
+    """:func:`chart_maps` of a loop whose chart is the same for the whole run (no torque
+    limit: the scalar ``gamma = 1/(1 + dM)``)."""
+    if system.torque_limited:
+        raise ValueError("with a torque limit the chart follows the clipping step by step "
+                         "(enter_chart)")
+    return chart_maps(system, scenario, chart_gamma(system, scenario, None))
+
+
 def enter_chart(system: System, scenario: Scenario, t, x: LoopState):
     """The chart of a step from ``(t, x)``: ``(rhs, y, leave)`` with ``rhs(t, y)`` the loop in
     the chart, ``y`` the state ``x`` in it, and ``leave(t1, y1)`` the plain state of a chart
@@ -93,16 +118,8 @@ def enter_chart(system: System, scenario: Scenario, t, x: LoopState):
     # with a torque limit the chart depends on which torques are clipped now
     torque = (closed_loop_rhs(system, scenario, t, x)[1].tau if system.torque_limited
               else None)
-    gamma = chart_gamma(system, scenario, torque)
-    y = x.replace(dq=x.dq + chart_offset(system, t, x.q, gamma))
-
-    def rhs(s, v):
-        return chart_rhs(system, scenario, gamma, s, v)
-
-    def leave(t1, y1):
-        return y1.replace(dq=y1.dq - chart_offset(system, t1, y1.q, gamma))
-
-    return rhs, y, leave
+    rhs, enter, leave = chart_maps(system, scenario, chart_gamma(system, scenario, torque))
+    return rhs, enter(t, x), leave
 
 
 def chart_step(stepper, system: System, scenario: Scenario, t, x: LoopState, h):

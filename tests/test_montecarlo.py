@@ -160,13 +160,15 @@ def _evaluate_in_chunks(runner, chunk):
 
 @pytest.fixture(scope="module")
 def narrow_runner(tmp_path_factory):
-    """40 scenarios in 16-lane slices: three slices, the last one padded."""
+    """40 scenarios in 16-lane slices: three slices, the last one padded, each streamed
+    through 5 lanes (so that lanes take new scenarios as others finish)."""
     spec = MonteCarloSpec(n=40, seed=9, t_final=0.01, keep=0)
     cfg, compiled = spec.resolve(), {}
 
     def make(chunk):
         runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
-                             tmp_path_factory.mktemp("narrow"), max_lanes=16)
+                             tmp_path_factory.mktemp("narrow"), max_lanes=16,
+                             queue_lanes=5)
         runner._compiled = compiled   # one compiled program for every chunking
         return runner
     return make

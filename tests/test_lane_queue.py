@@ -1,0 +1,56 @@
+"""The lane queue (``ftsmc_jax.lane_queue``): scenarios streamed through fewer lanes than
+there are scenarios come back each in its own slot, as the plain per-trajectory loop computes
+them, including trajectories that stop on the step budget."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ftsmc_jax import build_setup, resolve_config
+from ftsmc_jax.lane_queue import queue_runner
+from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+from ftsmc_jax.simulator import adaptive_pieces, simulator
+
+N, LANES = 7, 3
+# a step budget inside the spread of the attempts these 7 trajectories need over 0.02 s, so
+# that some stop on it and some finish (checked below)
+MAX_STEPS = 445
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfg = resolve_config(values={"simulation.t_final": 0.02,
+                                 "simulation.max_steps": MAX_STEPS})
+    setup = build_setup(cfg)
+    dist = ScenarioDistribution.from_config(cfg)
+    scenarios, _ = jax.vmap(lambda i: draw_scenario(dist, setup.system, 5, i))(
+        jnp.arange(N, dtype=jnp.int32))
+    plain = jax.jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(setup.system, scenarios)
+    queued = jax.jit(queue_runner(adaptive_pieces(setup), LANES))(setup.system, scenarios)
+    return plain, queued
+
+
+def test_every_scenario_comes_back_in_its_own_slot(runs):
+    plain, (metrics, _) = runs
+    # those that stop on the budget stop wherever their last attempt left them (below)
+    finished = ~np.asarray(plain.steps.inaccurate)
+    for name in ("ise", "iae", "effort", "peak_torque"):
+        a, b = np.asarray(getattr(plain.metrics, name)), np.asarray(getattr(metrics, name))
+        # the scenarios differ from each other by far more than this (so a mix-up fails),
+        # and a lane's position changes the last bits of its arithmetic (so not equality)
+        apart = np.abs(a[:, None, 0] - a[None, :, 0])
+        np.fill_diagonal(apart, np.inf)
+        assert np.min(apart) > 1e-5 * np.max(a[:, 0]), name
+        np.testing.assert_allclose(b[finished], a[finished], rtol=1e-6, err_msg=name)
+
+
+def test_step_budget_and_statistics_match_the_plain_loop(runs):
+    plain, (_, steps) = runs
+    tries_plain = np.asarray(plain.steps.accepted + plain.steps.rejected)
+    tries = np.asarray(steps.accepted + steps.rejected)
+    stopped = np.asarray(plain.steps.inaccurate)
+    assert 0 < stopped.sum() < N, tries_plain          # the budget stops some, not all
+    assert np.all(tries <= MAX_STEPS)
+    np.testing.assert_array_equal(np.asarray(steps.inaccurate), stopped)
+    # the same steps, up to the last-bit differences that move a step decision now and then
+    np.testing.assert_allclose(tries, tries_plain, rtol=0.02)
