@@ -15,6 +15,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ._fastmath import sincos
 from ._pytree import pytree_dataclass
 
 FAMILIES = ("paper", "none", "multisine", "steps", "noise")
@@ -32,9 +33,18 @@ class ForceParams:
     step_size: jax.Array
 
 
+def _sin(x):
+    """sin x. In float64 the vectorised polynomial of ``_fastmath`` (within 0.8 ulp; XLA's CPU
+    sine is a scalar libm call, and the multisine's 16 sines per evaluation were a quarter of
+    a Monte Carlo step attempt, BENCHMARKS.md log entry 16), exact up to |x| = 1e9 rad, i.e.
+    for 1e7 s at the highest frequency a family draws; in float32 its limit (1e5 rad, ~50 min
+    at 5 Hz) is too close, so XLA's."""
+    return sincos(x)[0] if x.dtype == jnp.float64 else jnp.sin(x)
+
+
 def external_force(p: ForceParams, t):
     """(2,) force at time t."""
-    sines = jnp.sum(p.amplitude * jnp.sin(p.frequency * t + p.phase), axis=1)
+    sines = jnp.sum(p.amplitude * _sin(p.frequency * t + p.phase), axis=1)
     on = (t >= p.step_time).astype(p.step_size.dtype)
     return sines + on @ p.step_size
 

@@ -44,3 +44,16 @@ def test_paper_force_and_none():
     f = external_force(paper_force(0.5), 0.7)
     np.testing.assert_allclose(f, [0.5 * np.sin(0.7), 0.5 * np.cos(0.7)], rtol=1e-14)
     assert np.all(np.asarray(external_force(draw("none", 0), 1.0)) == 0)
+
+
+def test_multisine_matches_numpy_far_from_the_origin():
+    """The float64 force uses the vectorised sine of ``_fastmath``: check the whole sum against
+    numpy where the arguments are ~3e7 rad (t up to 1e6 s), not only near zero. The arguments
+    may differ by an ulp (~4e-9 rad there: a fused multiply-add or not), hence the tolerance; a
+    wrong range reduction would be off by the amplitude."""
+    p = draw("multisine", 2)
+    t = np.concatenate([np.linspace(0.0, 10.0, 101), np.linspace(1e5, 1e6, 101)])
+    ours = np.asarray(jax.vmap(lambda s: external_force(p, s))(jnp.asarray(t)))
+    a, w, ph = (np.asarray(x) for x in (p.amplitude, p.frequency, p.phase))
+    expected = np.sum(a[None] * np.sin(w[None] * t[:, None, None] + ph[None]), axis=-1)
+    np.testing.assert_allclose(ours, expected, rtol=0, atol=1e-8)
