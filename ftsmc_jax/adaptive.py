@@ -200,6 +200,11 @@ _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
 _PACE_GRACE = 10
 
 
+def sample_count(t_final: float, save_every: float) -> int:
+    """Samples of a run, t = 0 and t_final included."""
+    return int(round(t_final / save_every)) + 1
+
+
 class AdaptiveLoop(NamedTuple):
     """The error-controlled loop of one trajectory in pieces, each a pure function:
     ``start(system, scenario) -> carry``; ``attempt(system, scenario, carry, decision=None)
@@ -221,7 +226,7 @@ def adaptive_loop(t_final: float, save_every: float,
     """The pieces of the loop (:class:`AdaptiveLoop`); ``buffered``: samples in a buffer
     carried by the loop (the scan of the differentiable loop) rather than one slot."""
     steady_start = metric_config.steady_start(t_final)
-    n_samples = int(round(t_final / save_every)) + 1
+    n_samples = sample_count(t_final, save_every)
     tol = tolerances
 
     def frame(system: System, scenario: Scenario):
@@ -377,7 +382,7 @@ def make_adaptive_simulator(t_final: float, save_every: float,
     decisions)`` takes exactly those steps instead of choosing them: the function whose
     derivative the differentiable loop computes (the decisions held constant), so that a
     finite difference can check it."""
-    n_samples = int(round(t_final / save_every)) + 1
+    n_samples = sample_count(t_final, save_every)
     buffered = differentiable or replay     # samples in a buffer carried by the scan
     loop = adaptive_loop(t_final, save_every, metric_config, tolerances, save=save,
                          buffered=buffered)

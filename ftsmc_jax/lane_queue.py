@@ -14,10 +14,23 @@ study keeps its queues fixed by the number of scenarios, ``montecarlo``).
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from .adaptive import AdaptiveLoop
+
+
+class _Queue(NamedTuple):
+    """The loop's state: per lane its trajectory's carry, its scenario and its queue entry
+    (``size`` once the queue is exhausted); the entries taken so far; the results buffer."""
+
+    carries: object
+    scenarios: object
+    slot: jax.Array
+    taken: jax.Array
+    results: object
 
 
 def _per_lane(mask, a, b):
@@ -38,56 +51,52 @@ def queue_runner(loop: AdaptiveLoop, lanes: int):
 
     def run(system, scenarios):
         size = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
-        width = min(lanes, size)
         start = jax.vmap(loop.start, in_axes=(None, 0))
         attempt = jax.vmap(lambda sc, c: loop.attempt(system, sc, c)[0])
         going = jax.vmap(loop.going)
-        finish = jax.vmap(lambda sc, c: loop.finish(system, sc, c), in_axes=(0, 0))
+        finish = jax.vmap(lambda sc, c: loop.finish(system, sc, c))
 
         def results_of(sc, c):
             rollout = finish(sc, c)
             return rollout.metrics, rollout.steps
 
-        slot = jnp.arange(width, dtype=jnp.int32)          # the queue entry of each lane
-        lane_scenarios = _take(scenarios, slot)
-        carries = start(system, lane_scenarios)
-        empty = jax.tree_util.tree_map(
-            lambda a: jnp.zeros((size,) + a.shape[1:], a.dtype),
-            jax.eval_shape(results_of, lane_scenarios, carries))
-        state = (carries, lane_scenarios, slot, jnp.asarray(width, jnp.int32), empty)
+        def done(q: _Queue):
+            """Lanes whose trajectory needs no more attempts and whose result is not stored."""
+            return ~going(q.carries) & (q.slot < size)
 
-        def refill(state):
-            carries, lane_scenarios, slot, taken, results = state
-            done = ~going(carries) & (slot < size)
+        def refill(q: _Queue, finished):
             # finished lanes store their results (the rest write to an index that is dropped)
-            where = jnp.where(done, slot, jnp.int32(size))
+            where = jnp.where(finished, q.slot, jnp.int32(size))
             results = jax.tree_util.tree_map(lambda buf, v: buf.at[where].set(v, mode="drop"),
-                                             results, results_of(lane_scenarios, carries))
+                                             q.results, results_of(q.scenarios, q.carries))
             # ... and take the next entries in lane order
-            nxt = taken + jnp.cumsum(done, dtype=jnp.int32) - 1
+            nxt = q.taken + jnp.cumsum(finished, dtype=jnp.int32) - 1
             fresh_slot = jnp.where(nxt < size, nxt, jnp.int32(size))
             fresh_scenarios = _take(scenarios, jnp.minimum(fresh_slot, size - 1))
-            fresh = start(system, fresh_scenarios)
-            return (_per_lane(done, fresh, carries),
-                    _per_lane(done, fresh_scenarios, lane_scenarios),
-                    jnp.where(done, fresh_slot, slot),
-                    taken + jnp.sum(done, dtype=jnp.int32), results)
+            return _Queue(_per_lane(finished, start(system, fresh_scenarios), q.carries),
+                          _per_lane(finished, fresh_scenarios, q.scenarios),
+                          jnp.where(finished, fresh_slot, q.slot),
+                          q.taken + jnp.sum(finished, dtype=jnp.int32), results)
 
-        def body(state):
-            carries, lane_scenarios, slot, taken, results = state
+        def body(q: _Queue):
             # No select is needed to keep finished lanes as they are: an attempt changes
             # nothing in a trajectory that reached t_final or halted, and one that used up its
             # budget is refilled below, before its next attempt (lanes past the end of the
             # queue compute on, unread).
-            carries = attempt(lane_scenarios, carries)
-            state = (carries, lane_scenarios, slot, taken, results)
-            finished = jnp.any(~going(carries) & (slot < size))
-            return jax.lax.cond(finished, refill, lambda s: s, state)
+            q = q._replace(carries=attempt(q.scenarios, q.carries))
+            finished = done(q)
+            return jax.lax.cond(jnp.any(finished), refill, lambda q, _: q, q, finished)
 
+        width = min(lanes, size)
+        slot = jnp.arange(width, dtype=jnp.int32)          # the queue entry of each lane
+        first = _take(scenarios, slot)
+        carries = start(system, first)
+        empty = jax.tree_util.tree_map(lambda a: jnp.zeros((size,) + a.shape[1:], a.dtype),
+                                       jax.eval_shape(results_of, first, carries))
+        q = _Queue(carries, first, slot, jnp.asarray(width, jnp.int32), empty)
         # lanes whose first scenario needs no attempt at all (t_final = 0) are refilled first
-        state = refill(state)
-        state = jax.lax.while_loop(lambda s: jnp.any(s[2] < size), body, state)
-        metrics, steps = state[4]
-        return metrics, steps
+        q = refill(q, done(q))
+        q = jax.lax.while_loop(lambda q: jnp.any(q.slot < size), body, q)
+        return q.results
 
     return run

@@ -28,12 +28,10 @@ def simulator(setup: Setup, *, save: bool = False, checkpoint: bool = False, pro
     ``checkpoint``: for reverse-mode gradients (the fixed grid rematerialises each step; the
     error-controlled loop becomes a scan over ``max_steps`` checkpointed attempts).
     ``progress`` is honoured on the fixed grid only. ``metric_config`` replaces the setup's."""
-    metrics = metric_config or setup.metric_config
     if is_adaptive(setup):
-        sim = setup.config["simulation"]
-        return make_adaptive_simulator(setup.grid.t_final, sim["save_every"], metrics,
-                                       tolerances_from_config(setup.config), save=save,
+        return make_adaptive_simulator(*_adaptive_settings(setup, metric_config), save=save,
                                        differentiable=checkpoint)
+    metrics = metric_config or setup.metric_config
     return make_simulator(setup.grid, metrics, save=save, checkpoint=checkpoint,
                           progress=progress, progress_updates=progress_updates)
 
@@ -43,7 +41,10 @@ def adaptive_pieces(setup: Setup, metric_config=None) -> AdaptiveLoop:
     ``ftsmc_jax.lane_queue``); ``setup`` must ask for error control."""
     if not is_adaptive(setup):
         raise ValueError("the fixed grid has no per-trajectory loop to stream")
-    sim = setup.config["simulation"]
-    return adaptive_loop(setup.grid.t_final, sim["save_every"],
-                         metric_config or setup.metric_config,
-                         tolerances_from_config(setup.config))
+    return adaptive_loop(*_adaptive_settings(setup, metric_config))
+
+
+def _adaptive_settings(setup: Setup, metric_config=None) -> tuple:
+    """``(t_final, save_every, metric_config, tolerances)`` of ``setup``'s error control."""
+    return (setup.grid.t_final, setup.config["simulation"]["save_every"],
+            metric_config or setup.metric_config, tolerances_from_config(setup.config))
