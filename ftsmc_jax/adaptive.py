@@ -1,13 +1,15 @@
-"""Error-controlled integration: the Dormand–Prince 5(4) pair with a PI step-size controller,
-per trajectory (docs/model.md §6).
+"""Error-controlled integration: an embedded pair (``ftsmc_jax.embedded_pairs``: the
+Dormand–Prince 5(4) pair by default, the Rosenbrock method RODAS for stiff loops) with a PI
+step-size controller, per trajectory (docs/model.md §6).
 
 ``make_adaptive_simulator`` returns the same pure ``run(system, scenario) -> Rollout`` as
 ``rollout.make_simulator``, but every trajectory chooses its own steps: each attempt takes one
-Dormand–Prince step (order 5, with the embedded order-4 solution for the error estimate),
-measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` over the whole state (arm,
-velocity filter, network weights), accepts the step when the norm is <= 1 and proposes the next
-step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h * safety * norm^-b1 *
-norm_prev^b2``). A rejected step is retried from the same state with a smaller step.
+step of the pair (Dormand–Prince: order 5, with the embedded order-4 solution for the error
+estimate), measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` over the whole
+state (arm, velocity filter, network weights), accepts the step when the norm is <= 1 and
+proposes the next step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h *
+safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejected step is
+retried from the same state with a smaller step.
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
 in every stage, chart controllers are stepped in the surface chart, and the metrics are
@@ -27,9 +29,10 @@ memory is ~ the carry times ``max_steps``). The step-size decisions are treated 
 (``stop_gradient`` on the error norm): the gradient is that of the solution on the step
 sequence taken, which is what a finite difference with the same steps measures.
 
-The pair is used first-same-as-last: the seventh stage of an accepted step, ``f(t + h, y1)``,
-is the next step's first, so a step costs six evaluations of the loop (seven where the
-torque limit makes the chart change from step to step, docs/model.md §6).
+The pair is used first-same-as-last: ``f(t + h, y1)``, which every pair returns (for
+Dormand–Prince its seventh stage), is the next step's first, so a step costs six evaluations
+of the loop (seven where the torque limit makes the chart change from step to step,
+docs/model.md §6).
 
 A trajectory whose step size collapses is halted early (the *pace check*): every 10,000
 attempts, one that advanced less than 5e-8 s per attempt over them, and at that pace cannot
@@ -38,9 +41,8 @@ so that the check does not depend on the horizon), is flagged ``stalled`` instea
 carried to ``max_steps`` (which, in a batch, holds every trajectory of the batch). Measured
 where this happens: the torque-limited loop, where one joint's torque is clipped and the
 other's is not, becomes stiff (the clipped joint's velocity drives the other joint's torque
-through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5e-10 s), or its
-step size collapses where joints enter and leave the limit (docs/model.md §6). Two scipy
-methods fail on the same trajectories.
+through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5e-10 s) for
+the explicit pair; RODAS, which is L-stable, gets through them (docs/model.md §6).
 
 A trajectory is flagged ``inaccurate`` when it stalled, used up ``max_steps`` before
 ``t_final``, or had to accept a step at the floor ``h_min`` with its error norm above 1.
@@ -55,33 +57,18 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass, tree_select
 from .closed_loop import Scenario, System, closed_loop_rhs, initial_state
+from .embedded_pairs import DOPRI5, PAIRS, EmbeddedPair
 from .metrics import (MetricConfig, metrics_finalize, metrics_init, metrics_update_interval)
 from .rollout import Rollout, Trajectory
 from .surface_chart import enter_chart, run_chart
-
-# Dormand and Prince (1980), RK5(4)7M; b of order 5 (FSAL: the 7th stage is f(t + h, y1)).
-_C = (0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0)
-_A = ((),
-      (1 / 5,),
-      (3 / 40, 9 / 40),
-      (44 / 45, -56 / 15, 32 / 9),
-      (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
-      (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
-      (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84))
-# b (order 5) minus b* (order 4): the error estimate's weights
-_E = (71 / 57600, 0.0, -71 / 16695, 71 / 1920, -17253 / 339200, 22 / 525, -1 / 40)
-# Hairer's continuous extension of order 4 (dopri5.f, CONTD5)
-_D = (-12715105075 / 11282082432, 0.0, 87487479700 / 32700410799,
-      -10690763975 / 1880347072, 701980252875 / 199316789632, -1453857185 / 822651844,
-      69997945 / 29380423)
-
 
 @dataclasses.dataclass(frozen=True)
 class Tolerances:
     """Static settings of the error control: rtol, atol (of the error norm), max_steps (step
     attempts per trajectory), h_first (the first attempt), h_min (the floor: a step there is
     accepted and the trajectory flagged), safety and the PI exponents, the limits of one
-    change of step (``factor_min``, ``factor_max``)."""
+    change of step (``factor_min``, ``factor_max``); the PI exponents are
+    ``pi_integral / k`` and ``pi_proportional / k`` with ``k`` the method's error order."""
 
     rtol: float = 1e-8
     atol: float = 1e-10
@@ -89,8 +76,8 @@ class Tolerances:
     h_first: float = 1e-9
     h_min: float = 1e-14
     safety: float = 0.9
-    beta1: float = 0.7 / 5       # integral part (k = order of the error estimate + 1)
-    beta2: float = 0.4 / 5       # proportional part
+    pi_integral: float = 0.7     # the PI rule's exponents times k (the method's error order)
+    pi_proportional: float = 0.4
     factor_min: float = 0.2
     factor_max: float = 10.0
 
@@ -131,46 +118,6 @@ class _Carry(NamedTuple):
     tries: jax.Array
     mark: tuple
     halted: jax.Array
-
-
-def _axpy(base, terms):
-    """``base + sum_i a_i k_i`` over pytrees (terms: pairs (a_i, k_i) with a_i traced)."""
-    def one(b, *ks):
-        out = b
-        for (a, _), k in zip(terms, ks):
-            out = out + a * k
-        return out
-    return jax.tree_util.tree_map(one, base, *[k for _, k in terms])
-
-
-def dopri5_step(rhs, t, y, h, k1):
-    """One Dormand–Prince step from ``(t, y)`` with first stage ``k1 = rhs(t, y)[0]``.
-    Returns ``(y1, error, ks, out1)``: the order-5 solution, the embedded error estimate
-    (pytrees), the seven stages and the signals at ``(t + h, y1)``."""
-    ks = [k1]
-    out1 = None
-    for i in range(1, 7):
-        yi = _axpy(y, [(h * a, ks[j]) for j, a in enumerate(_A[i]) if a != 0.0])
-        ki, out = rhs(t + _C[i] * h, yi)
-        ks.append(ki)
-        if i == 6:
-            y1, out1 = yi, out
-    error = _axpy(jax.tree_util.tree_map(jnp.zeros_like, y),
-                  [(h * e, ks[j]) for j, e in enumerate(_E) if e != 0.0])
-    return y1, error, ks, out1
-
-
-def dense_output(y0, y1, ks, h, theta):
-    """The 4th-order interpolant of a Dormand–Prince step at ``t0 + theta h``."""
-    d = _axpy(jax.tree_util.tree_map(jnp.zeros_like, y0),
-              [(h * c, ks[j]) for j, c in enumerate(_D) if c != 0.0])
-
-    def one(a, b, k1, k7, dd):
-        r2 = b - a
-        r3 = h * k1 - r2
-        r4 = r2 - h * k7 - r3
-        return a + theta * (r2 + (1 - theta) * (r3 + theta * (r4 + (1 - theta) * dd)))
-    return jax.tree_util.tree_map(one, y0, y1, ks[0], ks[6], d)
 
 
 def error_norm(error, y0, y1, tol: Tolerances):
@@ -221,13 +168,15 @@ class AdaptiveLoop(NamedTuple):
 
 def adaptive_loop(t_final: float, save_every: float,
                   metric_config: MetricConfig = MetricConfig(),
-                  tolerances: Tolerances = Tolerances(), *, save: bool = False,
-                  buffered: bool = False) -> AdaptiveLoop:
-    """The pieces of the loop (:class:`AdaptiveLoop`); ``buffered``: samples in a buffer
-    carried by the loop (the scan of the differentiable loop) rather than one slot."""
+                  tolerances: Tolerances = Tolerances(), method: EmbeddedPair = DOPRI5, *,
+                  save: bool = False, buffered: bool = False) -> AdaptiveLoop:
+    """The pieces of the loop (:class:`AdaptiveLoop`) with the embedded pair ``method``
+    (``ftsmc_jax.embedded_pairs``); ``buffered``: samples in a buffer carried by the loop (the
+    scan of the differentiable loop) rather than one slot."""
     steady_start = metric_config.steady_start(t_final)
     n_samples = sample_count(t_final, save_every)
     tol = tolerances
+    k_err = method.error_order
 
     def frame(system: System, scenario: Scenario):
         """The plain loop ``f``, whether it runs first-same-as-last, and the coordinates the
@@ -283,7 +232,8 @@ def adaptive_loop(t_final: float, save_every: float,
         else:
             rhs, y, leave = enter_chart(system, scenario, t, y_c)
             k1, out_start = rhs(t, y)
-        y1, err, ks, out_end = dopri5_step(rhs, t, y, h, k1)
+        step = method.step(rhs, t, y, h, k1)
+        y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
         finite = jnp.isfinite(norm)
         at_floor = h <= tol.h_min
@@ -292,8 +242,9 @@ def adaptive_loop(t_final: float, save_every: float,
             accept = decision[1]
         # PI proposal after an accepted step; a plain shrink after a rejected one
         safe_norm = jnp.where(finite, jnp.maximum(norm, 1e-10), 1e10)
-        grow = tol.safety * safe_norm ** (-tol.beta1) * norm_prev ** tol.beta2
-        shrink = tol.safety * safe_norm ** (-1 / 5)
+        grow = (tol.safety * safe_norm ** (-(tol.pi_integral / k_err))
+                * norm_prev ** (tol.pi_proportional / k_err))
+        shrink = tol.safety * safe_norm ** (-1 / k_err)
         factor = jnp.clip(jnp.where(accept, grow, jnp.minimum(shrink, 1.0)),
                           tol.factor_min, tol.factor_max)
         h_next = jnp.maximum(h * factor, tol.h_min)
@@ -314,7 +265,8 @@ def adaptive_loop(t_final: float, save_every: float,
             # at most one sample per accepted step (h <= save_every), from its dense output
             ts = k_next.astype(dtype) * save_every
             write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
-            out_s = rhs(ts, dense_output(y, y1, ks, h, jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
+            out_s = rhs(ts, method.dense(y, y1, step.dense, h,
+                                         jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
             if buffered:
                 # one entry of the buffer is written (not a select over all of it)
                 idx = jnp.minimum(k_next, n_samples - 1)
@@ -341,7 +293,7 @@ def adaptive_loop(t_final: float, save_every: float,
         stats_out = stats_out.replace(stalled=stats_out.stalled | stall,
                                       inaccurate=stats_out.inaccurate | stall)
         carry_out = _Carry(t_out, tree_select(take, y_next, y_c),
-                           tree_select(take, ks[6], k1_c) if fsal else k1_c,
+                           tree_select(take, step.k_end, k1_c) if fsal else k1_c,
                            tree_select(take, out_end, out_c) if fsal else out_c,
                            jnp.where(active, h_next, h_prop),
                            jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
@@ -372,7 +324,8 @@ def adaptive_loop(t_final: float, save_every: float,
 
 def make_adaptive_simulator(t_final: float, save_every: float,
                             metric_config: MetricConfig = MetricConfig(),
-                            tolerances: Tolerances = Tolerances(), *, save: bool = False,
+                            tolerances: Tolerances = Tolerances(),
+                            method: EmbeddedPair = DOPRI5, *, save: bool = False,
                             differentiable: bool = False, replay: bool = False):
     """A pure ``run(system, scenario) -> Rollout`` integrated with error control (module
     docstring). The Rollout's ``steps`` holds the :class:`StepStatistics`.
@@ -384,7 +337,7 @@ def make_adaptive_simulator(t_final: float, save_every: float,
     finite difference can check it."""
     n_samples = sample_count(t_final, save_every)
     buffered = differentiable or replay     # samples in a buffer carried by the scan
-    loop = adaptive_loop(t_final, save_every, metric_config, tolerances, save=save,
+    loop = adaptive_loop(t_final, save_every, metric_config, tolerances, method, save=save,
                          buffered=buffered)
     tol = tolerances
 
@@ -422,6 +375,11 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         return rollout
 
     return run
+
+
+def method_from_config(cfg: dict) -> EmbeddedPair:
+    """The embedded pair of ``simulation.method``."""
+    return PAIRS[cfg["simulation"]["method"]]
 
 
 def tolerances_from_config(cfg: dict) -> Tolerances:

@@ -43,7 +43,7 @@ from .closed_loop import Outputs
 from .forces import FAMILIES
 from .metrics import METRIC_NAMES
 from .lane_queue import queue_runner
-from .simulator import adaptive_pieces, is_adaptive, simulator
+from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .stats import describe, wilson_interval
 
@@ -175,6 +175,9 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
     summary = runner.merge(sim_s, computed)
     log(f"ftsmc montecarlo: wrote {out_dir}/scenarios.csv, summary.json and figures "
         f"({spec.n} scenarios)")
+    remedy = summary.get("integration", {}).get("remedy")
+    if remedy:
+        log(f"ftsmc montecarlo: {remedy}")
     return MonteCarloResult(Path(out_dir), spec.n, computed, summary["failure"]["rate"],
                             summary)
 
@@ -463,12 +466,14 @@ class StudyRunner:
         """The error control's report: tolerances, step counts, flagged trajectories."""
         ki = int(inaccurate.sum())
         sim = self.cfg["simulation"]
-        return {"method": sim["method"], "rtol": sim["rtol"], "atol": sim["atol"],
-                "max_steps": sim["max_steps"],
+        stalled = int(data["stalled"].sum())
+        remedy = stiff_remedy(sim["method"], stalled)
+        return {**({"remedy": remedy} if remedy else {}), "method": sim["method"],
+                "rtol": sim["rtol"], "atol": sim["atol"], "max_steps": sim["max_steps"],
                 "accepted_steps": describe(data["accepted_steps"].astype(float)),
                 "rejected_steps": describe(data["rejected_steps"].astype(float)),
                 "max_error_norm": float(np.max(data["max_error_norm"])),
-                "stalled": int(data["stalled"].sum()),
+                "stalled": stalled,
                 "inaccurate": {"definition": "the step size collapsed (stalled: halted by the "
                                "pace check), max_steps used up, or a step forced at the "
                                "smallest step size; counted neither as settled nor as failed",

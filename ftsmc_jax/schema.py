@@ -154,18 +154,19 @@ SIMULATION = Section("simulation", (
     Key("growth", 1.02, rule=ABOVE_ONE, help="ratio of successive graded steps"),
     Key("save_every", 1e-3, rule=POSITIVE, unit="s"),
     Key("precision", "float64", CHOICE, choices=("float64", "float32")),
-    Key("method", "dopri5", CHOICE, choices=("dopri5", "rk4"),
+    Key("method", "dopri5", CHOICE, choices=("dopri5", "rodas4", "rk4"),
         help="dopri5: error-controlled Dormand-Prince 5(4), its first step dt_first, "
-        "trajectories flagged where inaccurate; rk4: the graded fixed grid (no error "
-        "estimate; the default of `fixed-time` and `tune`, docs/model.md §6)"),
+        "trajectories flagged where inaccurate; rodas4: error-controlled Rosenbrock RODAS "
+        "4(3), L-stable, for stiff (torque-limited) loops; rk4: the graded fixed grid (no "
+        "error estimate; the default of `fixed-time` and `tune`, docs/model.md §6)"),
     Key("rtol", DERIVED, rule=POSITIVE, derive=_default_rtol,
         derived_text="1e-10; float32: 1e-5",
-        help="dopri5: relative tolerance of the error norm (docs/model.md §6)"),
+        help="dopri5, rodas4: relative tolerance of the error norm (docs/model.md §6)"),
     Key("atol", DERIVED, rule=POSITIVE, derive=_default_atol,
         derived_text="rtol/100",
-        help="dopri5: absolute tolerance of the error norm"),
+        help="dopri5, rodas4: absolute tolerance of the error norm"),
     Key("max_steps", 10_000_000, INTEGER, minimum=1,
-        help="dopri5: step attempts per trajectory (beyond: flagged inaccurate)"),
+        help="dopri5, rodas4: step attempts per trajectory (beyond: flagged inaccurate)"),
 ), help="the time grid and the integrator",
     checks=(_check_steps, _check_grid, _check_sample_size, _check_tolerance))
 

@@ -1,12 +1,14 @@
 """The simulator a configuration asks for: the fixed graded grid (``simulation.method =
-"rk4"``, ``ftsmc_jax.rollout``) or error control (``"dopri5"``, ``ftsmc_jax.adaptive``).
+"rk4"``, ``ftsmc_jax.rollout``) or error control (``"dopri5"``, ``"rodas4"``,
+``ftsmc_jax.adaptive``).
 
 Both return a pure ``run(system, scenario) -> Rollout``; studies call :func:`simulator`
 instead of choosing themselves.
 """
 from __future__ import annotations
 
-from .adaptive import AdaptiveLoop, adaptive_loop, make_adaptive_simulator, tolerances_from_config
+from .adaptive import (AdaptiveLoop, adaptive_loop, make_adaptive_simulator, method_from_config,
+                       tolerances_from_config)
 from .builders import Setup
 from .rollout import make_simulator
 
@@ -20,6 +22,15 @@ def describe_integration(sim: dict) -> str:
     if sim["method"] == "rk4":
         return f"rk4, dt = {sim['dt']:g} s"
     return f"{sim['method']}, rtol = {sim['rtol']:g}, atol = {sim['atol']:g}"
+
+
+def stiff_remedy(method: str, stalled: int) -> str | None:
+    """What to do about trajectories the explicit pair's pace check halted (None if none)."""
+    if not stalled or method != "dopri5":
+        return None
+    return (f"{stalled} trajectory(ies) stalled: the loop turned stiff (typically one joint's "
+            "torque clipped, the other's not); rerun with --set simulation.method=rodas4, the "
+            "L-stable Rosenbrock pair (docs/model.md §6)")
 
 
 def simulator(setup: Setup, *, save: bool = False, checkpoint: bool = False, progress=None,
@@ -45,6 +56,8 @@ def adaptive_pieces(setup: Setup, metric_config=None) -> AdaptiveLoop:
 
 
 def _adaptive_settings(setup: Setup, metric_config=None) -> tuple:
-    """``(t_final, save_every, metric_config, tolerances)`` of ``setup``'s error control."""
+    """``(t_final, save_every, metric_config, tolerances, method)`` of ``setup``'s error
+    control."""
     return (setup.grid.t_final, setup.config["simulation"]["save_every"],
-            metric_config or setup.metric_config, tolerances_from_config(setup.config))
+            metric_config or setup.metric_config, tolerances_from_config(setup.config),
+            method_from_config(setup.config))

@@ -10,7 +10,8 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from ftsmc_jax import build_setup, resolve_config
-from ftsmc_jax.adaptive import Tolerances, dense_output, dopri5_step, make_adaptive_simulator
+from ftsmc_jax.adaptive import Tolerances, make_adaptive_simulator
+from ftsmc_jax.embedded_pairs import dopri5_dense, dopri5_step
 from ftsmc_jax.simulator import simulator
 
 DOPRI5 = ["simulation.method=dopri5"]
@@ -25,10 +26,10 @@ def test_one_step_has_order_5_and_its_estimate_order_4_on_a_closed_form():
     for h in (0.1, 0.05, 0.025):
         y0 = exact(0.3)
         k1 = rhs(0.3, y0)[0]
-        y1, est, ks, _ = dopri5_step(rhs, 0.3, y0, h, k1)
+        y1, est, _, _, ks = dopri5_step(rhs, 0.3, y0, h, k1)
         errs.append(abs(float(y1 - exact(0.3 + h))))
         ests.append(abs(float(est)))
-        dens.append(abs(float(dense_output(y0, y1, ks, h, 0.5) - exact(0.3 + h / 2))))
+        dens.append(abs(float(dopri5_dense(y0, y1, ks, h, 0.5) - exact(0.3 + h / 2))))
 
     def slope(e):
         return np.log2(e[0] / e[1]), np.log2(e[1] / e[2])

@@ -14,8 +14,8 @@ import jax
 import numpy as np
 import pytest
 
-from accuracy_cases import (PRIMARY, TORQUE_LIMIT, Case, all_cases, reference_pair,
-                            reference_solution, references_with_fallback)
+from accuracy_cases import (METHOD_ORDER, PRIMARY, TORQUE_LIMIT, Case, all_cases,
+                            reference_pair, reference_solution, references_with_fallback)
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
 
 from ftsmc_jax.simulator import simulator as configured_simulator
@@ -210,3 +210,26 @@ def test_reference_torque_limit_matches_simulator():
     err = float(np.abs(q - reference_solution(case, PRIMARY)).max())
     print(f"\ntorque-limited 0.3 s, RK4 defaults vs scipy: max |q - q_ref| = {err:.2e}")
     assert err <= LIMITED_TOLERANCE
+
+
+@pytest.mark.slow
+@pytest.mark.reference
+def test_rodas4_gets_through_every_torque_limited_case():
+    """The stiff pair on the torque-limited cases (five of which the explicit pair flags):
+    none flagged, and within 1e-5 rad of every scipy method that solves the case (cases 16
+    and 17 have only Radau, 19 and 21 none: every scipy method stalls; measured ~12 min)."""
+    from accuracy_cases import load
+
+    cases = [c for c in all_cases() if c.torque_limit > 0]
+    references_with_fallback(cases, processes=2)        # computed and cached if missing
+    q, flags = simulate(cases, extra=["simulation.method=rodas4"])
+    shown, off = [], {}
+    for c, qc, flagged in zip(cases, q, flags):
+        errs = {m: float(np.abs(qc - r["q"]).max()) for m in METHOD_ORDER
+                if (r := load(c, m)) is not None and r["ok"]}
+        shown.append(f"{c.name} " + (", ".join(f"{m} {e:.1e}" for m, e in errs.items())
+                                    or "no scipy solution") + (" (inaccurate)" if flagged else ""))
+        if flagged or any(not e <= TARGET for e in errs.values()):
+            off[c.name] = (flagged, errs)
+    print("\nrodas4, torque-limited cases, max |q - q_scipy| over 2 s: " + "; ".join(shown))
+    assert not off, off

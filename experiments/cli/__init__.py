@@ -160,7 +160,7 @@ def cmd_simulate(args) -> int:
     from ftsmc_jax.builders import build_gains, build_setup
     from ftsmc_jax.config import to_toml
     from ftsmc_jax.metrics import METRIC_NAMES
-    from ftsmc_jax.simulator import describe_integration, simulator
+    from ftsmc_jax.simulator import describe_integration, simulator, stiff_remedy
 
     setup = build_setup(cfg)
     grid = setup.grid
@@ -204,6 +204,10 @@ def cmd_simulate(args) -> int:
             "rejected_steps": int(s.rejected), "max_error_norm": float(s.max_error_norm),
             "min_step": float(s.min_step), "stalled": bool(s.stalled),
             "inaccurate": bool(s.inaccurate)}
+        remedy = stiff_remedy(sim["method"], int(s.stalled))
+        if remedy:
+            summary["integration"]["remedy"] = remedy
+            print(f"  flagged inaccurate: {remedy}", file=sys.stderr)
 
     with staged_output(args.out) as stage:
         np.savez(stage / "trajectory.npz", **traj)

@@ -1,0 +1,91 @@
+"""The Rosenbrock pair RODAS (``simulation.method = "rodas4"``): its orders on a closed form,
+its L-stability on a stiff closed form where the explicit pair cannot step, and the stiff
+torque-limited loop against scipy's implicit Radau where the explicit pair stalls."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from accuracy_cases import all_cases, integrate
+from ftsmc_jax import build_setup, resolve_config
+from ftsmc_jax.embedded_pairs import DOPRI5, RODAS4
+from ftsmc_jax.simulator import simulator
+
+
+def _slopes(e):
+    return np.log2(np.asarray(e[:-1]) / np.asarray(e[1:]))
+
+
+def test_rodas4_has_order_4_its_estimate_order_3_on_a_closed_form():
+    """y' = y + cos(t) (y = (3 e^t + sin t - cos t) / 2): one step's error falls as h^5, the
+    embedded estimate as h^4 and the dense output (order 3) as h^4 at mid-step."""
+    rhs = lambda t, y: (y + jnp.cos(t), None)                           # noqa: E731
+    exact = lambda t: (3 * jnp.exp(t) + jnp.sin(t) - jnp.cos(t)) / 2     # noqa: E731
+    errs, ests, dens = [], [], []
+    t0 = jnp.asarray(0.3)
+    for h in (0.1, 0.05, 0.025):
+        y0 = exact(t0)
+        r = RODAS4.step(rhs, t0, y0, h, rhs(t0, y0)[0])
+        errs.append(abs(float(r.y1 - exact(t0 + h))))
+        ests.append(abs(float(r.error)))
+        dens.append(abs(float(RODAS4.dense(y0, r.y1, r.dense, h, 0.5) - exact(t0 + h / 2))))
+    assert all(4.6 < s < 5.5 for s in _slopes(errs)), errs
+    assert all(3.6 < s < 4.5 for s in _slopes(ests)), ests
+    assert all(3.6 < s < 4.6 for s in _slopes(dens)), dens
+
+
+def test_rodas4_steps_a_stiff_closed_form_that_the_explicit_pair_cannot():
+    """Prothero-Robinson, y' = lambda (y - sin t) + cos t with lambda = -1e9 (y = sin t):
+    one RODAS step of 0.1 s lands on the solution with a small error estimate (L-stable and
+    stiffly accurate); the Dormand-Prince step of the same size blows up."""
+    lam = -1e9
+    rhs = lambda t, y: (lam * (y - jnp.sin(t)) + jnp.cos(t), None)      # noqa: E731
+    t0, h = jnp.asarray(0.5), 0.1
+    y0 = jnp.sin(t0)
+    r = RODAS4.step(rhs, t0, y0, h, rhs(t0, y0)[0])
+    assert abs(float(r.y1 - jnp.sin(t0 + h))) < 1e-9
+    assert abs(float(r.error)) < 1e-9
+    explicit = DOPRI5.step(rhs, t0, y0, h, rhs(t0, y0)[0])
+    assert not abs(float(explicit.y1 - jnp.sin(t0 + h))) < 1.0
+
+
+#: accuracy case 16 over its first 0.1 s: the commanded torque starts far above the 50 N m
+#: limit and the loop turns stiff within 25 ms (one joint clipped, the other not): scipy's
+#: DOP853 and LSODA reach t = 0.024 s in 120 s; Radau takes ~10 s
+STIFF_LIMITED = dataclasses.replace(
+    next(c for c in all_cases() if c.name.startswith("16-")), name="stiff-limited",
+    t_final=0.1)
+STIFF_TOLERANCE = 1e-6
+
+
+@pytest.mark.slow
+def test_rodas4_gets_through_the_stiff_torque_limited_loop():
+    """The stiff torque-limited start: the explicit pair is halted by its pace check
+    (``stalled``, flagged ``inaccurate``); RODAS at the default tolerance finishes unflagged
+    and agrees with scipy's Radau (rtol 1e-11) to 1e-6 rad."""
+    ref = integrate(STIFF_LIMITED, "Radau")
+    assert ref["ok"], ref["message"]
+    results = {}
+    for method in ("dopri5", "rodas4"):
+        setup = build_setup(resolve_config(overrides=[*STIFF_LIMITED.overrides(),
+                                                      f"simulation.method={method}"]))
+        results[method] = jax.jit(simulator(setup, save=True))(setup.system, setup.scenario)
+    explicit, implicit = results["dopri5"].steps, results["rodas4"].steps
+    assert bool(explicit.stalled) and bool(explicit.inaccurate)
+    assert not bool(implicit.inaccurate)
+    q = np.asarray(results["rodas4"].trajectory.outputs.q)
+    err = float(np.abs(q - ref["q"]).max())
+    print(f"\nstiff torque-limited 0.1 s: rodas4 {int(implicit.accepted)} steps "
+          f"({int(implicit.rejected)} rejected), max |q - q_Radau| = {err:.2e}; dopri5 halted "
+          f"after {int(explicit.accepted + explicit.rejected)} attempts")
+    assert err <= STIFF_TOLERANCE
+
+
+def test_a_stalled_explicit_run_names_the_stiff_pair_as_its_remedy():
+    from ftsmc_jax.simulator import stiff_remedy
+
+    assert stiff_remedy("dopri5", 0) is None
+    assert "simulation.method=rodas4" in stiff_remedy("dopri5", 3)
+    assert stiff_remedy("rodas4", 3) is None     # no further remedy to name
