@@ -87,7 +87,9 @@ class StepStatistics:
     """Per trajectory: accepted, rejected: () step counts; max_error_norm: () the largest
     error norm of an accepted step; min_step: () the smallest accepted step (s); stalled: ()
     bool, halted by the pace check; inaccurate: () bool, stalled, max_steps used up, or a step
-    forced at h_min; decisions: ``(h, accept)`` of every attempt, (max_steps,) each, from the
+    forced at h_min; stiff_rerun: () bool, the explicit pair stalled and the trajectory was
+    recomputed by the stiff pair (``simulator.stiff_fallback``; the counts are then the stiff
+    pair's); decisions: ``(h, accept)`` of every attempt, (max_steps,) each, from the
     differentiable loop only (None otherwise)."""
 
     accepted: jax.Array
@@ -96,6 +98,7 @@ class StepStatistics:
     min_step: jax.Array
     stalled: jax.Array
     inaccurate: jax.Array
+    stiff_rerun: jax.Array
     decisions: tuple | None = None
 
 
@@ -205,7 +208,8 @@ def adaptive_loop(t_final: float, save_every: float,
         stats0 = StepStatistics(accepted=zero_i, rejected=zero_i,
                                 max_error_norm=jnp.zeros((), dtype),
                                 min_step=jnp.asarray(jnp.inf, dtype),
-                                stalled=jnp.asarray(False), inaccurate=jnp.asarray(False))
+                                stalled=jnp.asarray(False), inaccurate=jnp.asarray(False),
+                                stiff_rerun=jnp.asarray(False))
         samples0 = None
         if save and buffered:
             # NaN where no step reached a sample (a halted or budget-exhausted trajectory)
@@ -256,7 +260,7 @@ def adaptive_loop(t_final: float, save_every: float,
             max_error_norm=jnp.maximum(stats.max_error_norm, jnp.where(finite, norm,
                                                                        jnp.inf)),
             min_step=jnp.minimum(stats.min_step, h),
-            stalled=stats.stalled,
+            stalled=stats.stalled, stiff_rerun=stats.stiff_rerun,
             inaccurate=stats.inaccurate | (at_floor & ~(finite & (norm <= 1.0))))
         active = (t < t_end) & ~halted
         take = active & accept

@@ -33,24 +33,26 @@ class _Queue(NamedTuple):
     results: object
 
 
-def _per_lane(mask, a, b):
+def per_lane(mask, a, b):
     """``where(mask, a, b)`` with the (lanes,) mask broadcast over each leaf's trailing axes."""
     return jax.tree_util.tree_map(
         lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - 1)), x, y), a, b)
 
 
-def _take(tree, index):
+def take(tree, index):
     return jax.tree_util.tree_map(lambda a: a[index], tree)
 
 
 def queue_runner(loop: AdaptiveLoop, lanes: int):
-    """``run(system, scenarios) -> (metrics, steps)``, each leaf (queue length, ...): the
-    metrics and step statistics of every scenario of the (queue length,)-batched
+    """``run(system, scenarios, count=None) -> (metrics, steps)``, each leaf (queue length,
+    ...): the metrics and step statistics of every scenario of the (queue length,)-batched
     ``scenarios``, as ``vmap`` of the plain loop gives them (the metrics-only loop of a study).
-    ``lanes`` trajectories run at a time."""
+    ``lanes`` trajectories run at a time. ``count`` (traced): only the first ``count``
+    scenarios are run (the others' results are zeros); none at all costs no attempt."""
 
-    def run(system, scenarios):
+    def run(system, scenarios, count=None):
         size = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+        bound = jnp.int32(size) if count is None else jnp.minimum(count, size).astype(jnp.int32)
         start = jax.vmap(loop.start, in_axes=(None, 0))
         attempt = jax.vmap(lambda sc, c: loop.attempt(system, sc, c)[0])
         going = jax.vmap(loop.going)
@@ -71,10 +73,10 @@ def queue_runner(loop: AdaptiveLoop, lanes: int):
                                              q.results, results_of(q.scenarios, q.carries))
             # ... and take the next entries in lane order
             nxt = q.taken + jnp.cumsum(finished, dtype=jnp.int32) - 1
-            fresh_slot = jnp.where(nxt < size, nxt, jnp.int32(size))
-            fresh_scenarios = _take(scenarios, jnp.minimum(fresh_slot, size - 1))
-            return _Queue(_per_lane(finished, start(system, fresh_scenarios), q.carries),
-                          _per_lane(finished, fresh_scenarios, q.scenarios),
+            fresh_slot = jnp.where(nxt < bound, nxt, jnp.int32(size))
+            fresh_scenarios = take(scenarios, jnp.minimum(fresh_slot, size - 1))
+            return _Queue(per_lane(finished, start(system, fresh_scenarios), q.carries),
+                          per_lane(finished, fresh_scenarios, q.scenarios),
                           jnp.where(finished, fresh_slot, q.slot),
                           q.taken + jnp.sum(finished, dtype=jnp.int32), results)
 
@@ -89,14 +91,27 @@ def queue_runner(loop: AdaptiveLoop, lanes: int):
 
         width = min(lanes, size)
         slot = jnp.arange(width, dtype=jnp.int32)          # the queue entry of each lane
-        first = _take(scenarios, slot)
+        first = take(scenarios, slot)
         carries = start(system, first)
+        slot = jnp.where(slot < bound, slot, jnp.int32(size))    # lanes with nothing to run
         empty = jax.tree_util.tree_map(lambda a: jnp.zeros((size,) + a.shape[1:], a.dtype),
                                        jax.eval_shape(results_of, first, carries))
-        q = _Queue(carries, first, slot, jnp.asarray(width, jnp.int32), empty)
+        q = _Queue(carries, first, slot, jnp.minimum(jnp.int32(width), bound), empty)
         # lanes whose first scenario needs no attempt at all (t_final = 0) are refilled first
         q = refill(q, done(q))
         q = jax.lax.while_loop(lambda q: jnp.any(q.slot < size), body, q)
         return q.results
 
     return run
+
+
+def rerun_where(run, system, scenarios, redo, results):
+    """``results`` (``(metrics, steps)`` of the queue-ordered ``scenarios``) with the
+    scenarios where ``redo`` (a (queue length,) mask) replaced by ``run(system, ...,
+    count)``'s (a :func:`queue_runner`): those scenarios, in queue order, are put first and
+    only they are run, so that the cost is theirs alone and the result is a function of the
+    queue's contents."""
+    order = jnp.argsort((~redo).astype(jnp.int32), stable=True)
+    count = jnp.sum(redo.astype(jnp.int32))
+    again = take(run(system, take(scenarios, order), count), jnp.argsort(order))
+    return per_lane(redo, again, results)

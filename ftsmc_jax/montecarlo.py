@@ -42,8 +42,8 @@ from .config import ConfigError
 from .closed_loop import Outputs
 from .forces import FAMILIES
 from .metrics import METRIC_NAMES
-from .lane_queue import queue_runner
-from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_remedy
+from .lane_queue import per_lane, queue_runner, rerun_where
+from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .stats import describe, wilson_interval
 
@@ -187,7 +187,7 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
 #: (column, StepStatistics field); every column is an integer count or flag but the norm
 STEP_FIELDS = (("accepted_steps", "accepted"), ("rejected_steps", "rejected"),
                ("max_error_norm", "max_error_norm"), ("stalled", "stalled"),
-               ("inaccurate", "inaccurate"))
+               ("inaccurate", "inaccurate"), ("stiff_rerun", "stiff_rerun"))
 
 
 def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
@@ -264,18 +264,28 @@ class StudyRunner:
         self._compiled = {}
 
     # ------------------------------------------------------------------ evaluation
-    def _study_fn(self, save=False):
+    def _study_fn(self, save=False, setup=None):
         dist, seed = self.dist, self.seed
-        if not save and is_adaptive(self.setup):
-            run = queue_runner(adaptive_pieces(self.setup), self.queue_lanes)
+        setup = setup or self.setup
+        if not save and is_adaptive(setup):
+            run = queue_runner(adaptive_pieces(setup), self.queue_lanes)
+            fallback = stiff_fallback(setup)
+            rerun = fallback and queue_runner(adaptive_pieces(fallback), self.queue_lanes)
 
             def streamed(system, indices):
                 scenarios, draws = jax.vmap(
                     lambda i: draw_scenario(dist, system, seed, i))(indices)
-                return draws, run(system, scenarios)
+                metrics, steps = run(system, scenarios)
+                if rerun:
+                    # the ones the explicit pair stalled on, again with the stiff pair
+                    stalled = steps.stalled
+                    metrics, steps = rerun_where(rerun, system, scenarios, stalled,
+                                                 (metrics, steps))
+                    steps = steps.replace(stiff_rerun=stalled)
+                return draws, (metrics, steps)
 
             return jax.jit(streamed)
-        sim = simulator(self.setup, save=save)
+        sim = simulator(setup, save=save)
 
         def one(system, index):
             scenario, draw = draw_scenario(dist, system, seed, index)
@@ -467,25 +477,33 @@ class StudyRunner:
         ki = int(inaccurate.sum())
         sim = self.cfg["simulation"]
         stalled = int(data["stalled"].sum())
-        remedy = stiff_remedy(sim["method"], stalled)
+        remedy = stiff_remedy(sim, stalled)
         return {**({"remedy": remedy} if remedy else {}), "method": sim["method"],
                 "rtol": sim["rtol"], "atol": sim["atol"], "max_steps": sim["max_steps"],
                 "accepted_steps": describe(data["accepted_steps"].astype(float)),
                 "rejected_steps": describe(data["rejected_steps"].astype(float)),
                 "max_error_norm": float(np.max(data["max_error_norm"])),
                 "stalled": stalled,
+                "stiff_fallback": sim["stiff_fallback"] if sim["method"] == "dopri5" else None,
+                "stiff_reruns": int(data["stiff_rerun"].sum()),
                 "inaccurate": {"definition": "the step size collapsed (stalled: halted by the "
                                "pace check), max_steps used up, or a step forced at the "
                                "smallest step size; counted neither as settled nor as failed",
                                "count": ki, "rate": ki / self.n,
                                "ci95": list(wilson_interval(ki, self.n))}}
 
-    def kept_trajectories(self) -> dict | None:
-        """Every signal of the first ``keep`` scenarios (for the figures)."""
+    def kept_trajectories(self, redo=None) -> dict | None:
+        """Every signal of the first ``keep`` scenarios (for the figures); those where
+        ``redo`` (the ``stiff_rerun`` column) from the stiff fallback, as in the study."""
         if self.keep == 0:
             return None
-        fn = self._study_fn(save=True)
-        draw, traj = fn(self.setup.system, jnp.arange(self.keep, dtype=jnp.int32))
+        indices = jnp.arange(self.keep, dtype=jnp.int32)
+        _, traj = self._study_fn(save=True)(self.setup.system, indices)
+        fallback = stiff_fallback(self.setup)
+        if fallback is not None and redo is not None and np.any(redo[:self.keep]):
+            _, again = self._study_fn(save=True, setup=fallback)(self.setup.system, indices)
+            mask = jnp.asarray(np.asarray(redo[:self.keep], bool))
+            traj = traj.replace(outputs=per_lane(mask, again.outputs, traj.outputs))
         out = {"t": np.asarray(traj.t[0])}
         for f in dataclasses.fields(Outputs):
             out[f.name] = np.asarray(getattr(traj.outputs, f.name))
@@ -502,7 +520,7 @@ class StudyRunner:
         write_text_atomic(self.out / "scenarios.csv", self.csv_text(data))
         write_text_atomic(self.out / "summary.json",
                           json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        kept = self.kept_trajectories()
+        kept = self.kept_trajectories(data.get("stiff_rerun"))
         figures = write_figures(self.out, data, summary, kept, self.failed(data))
         steps = (float(np.mean(data["accepted_steps"] + data["rejected_steps"]))
                  if "inaccurate" in data else self.setup.grid.n_steps)

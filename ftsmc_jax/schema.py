@@ -165,6 +165,9 @@ SIMULATION = Section("simulation", (
     Key("atol", DERIVED, rule=POSITIVE, derive=_default_atol,
         derived_text="rtol/100",
         help="dopri5, rodas4: absolute tolerance of the error norm"),
+    Key("stiff_fallback", "rodas4", CHOICE, choices=("rodas4", "none"),
+        help="dopri5: a trajectory its pace check halts (stiff) is recomputed by this pair "
+        "(rodas4) or left flagged (none)"),
     Key("max_steps", 10_000_000, INTEGER, minimum=1,
         help="dopri5, rodas4: step attempts per trajectory (beyond: flagged inaccurate)"),
 ), help="the time grid and the integrator",

@@ -7,6 +7,8 @@ instead of choosing themselves.
 """
 from __future__ import annotations
 
+import dataclasses
+
 from .adaptive import (AdaptiveLoop, adaptive_loop, make_adaptive_simulator, method_from_config,
                        tolerances_from_config)
 from .builders import Setup
@@ -24,9 +26,21 @@ def describe_integration(sim: dict) -> str:
     return f"{sim['method']}, rtol = {sim['rtol']:g}, atol = {sim['atol']:g}"
 
 
-def stiff_remedy(method: str, stalled: int) -> str | None:
-    """What to do about trajectories the explicit pair's pace check halted (None if none)."""
-    if not stalled or method != "dopri5":
+def stiff_fallback(setup: Setup) -> Setup | None:
+    """The setup that recomputes the trajectories the explicit pair's pace check halts
+    (``simulation.stiff_fallback``, the stiff pair RODAS by default; docs/model.md §6), or
+    None where there is no fallback."""
+    sim = setup.config["simulation"]
+    if sim["method"] != "dopri5" or sim["stiff_fallback"] == "none":
+        return None
+    cfg = {**setup.config, "simulation": {**sim, "method": sim["stiff_fallback"]}}
+    return dataclasses.replace(setup, config=cfg)
+
+
+def stiff_remedy(sim: dict, stalled: int) -> str | None:
+    """What to do about trajectories the explicit pair's pace check halted and nothing
+    recomputed (None if there are none)."""
+    if not stalled or sim["method"] != "dopri5" or sim["stiff_fallback"] != "none":
         return None
     return (f"{stalled} trajectory(ies) stalled: the loop turned stiff (typically one joint's "
             "torque clipped, the other's not); rerun with --set simulation.method=rodas4, the "

@@ -54,3 +54,32 @@ def test_step_budget_and_statistics_match_the_plain_loop(runs):
     np.testing.assert_array_equal(np.asarray(steps.inaccurate), stopped)
     # the same steps, up to the last-bit differences that move a step decision now and then
     np.testing.assert_allclose(tries, tries_plain, rtol=0.02)
+
+
+def test_rerun_where_replaces_exactly_the_masked_scenarios(runs):
+    """``rerun_where`` (the stiff fallback's mechanism): the masked scenarios come back as a
+    second queue computes them (here at another tolerance, so that every result differs), in
+    their own slots; the others are untouched."""
+    from ftsmc_jax.lane_queue import rerun_where
+
+    _, queued = runs
+    cfg = resolve_config(values={"simulation.t_final": 0.02, "simulation.max_steps": MAX_STEPS,
+                                 "simulation.rtol": 1e-6})
+    setup = build_setup(cfg)
+    dist = ScenarioDistribution.from_config(cfg)
+    scenarios, _ = jax.vmap(lambda i: draw_scenario(dist, setup.system, 5, i))(
+        jnp.arange(N, dtype=jnp.int32))
+    other_run = queue_runner(adaptive_pieces(setup), LANES)
+    other = jax.jit(other_run)(setup.system, scenarios)
+    redo = jnp.asarray([False, True, False, True, True, False, True])
+    mixed = jax.jit(lambda s, sc, r, res: rerun_where(other_run, s, sc, r, res))(
+        setup.system, scenarios, redo, queued)
+    mask = np.asarray(redo)
+    for name in ("ise", "iae"):
+        a, b, c = (np.asarray(getattr(m[0], name)) for m in (queued, other, mixed))
+        assert np.all(a[mask] != b[mask]), name            # the two runs differ everywhere
+        np.testing.assert_array_equal(c[~mask], a[~mask])
+        np.testing.assert_allclose(c[mask], b[mask], rtol=1e-9)
+    tries = [np.asarray(m[1].accepted + m[1].rejected) for m in (queued, other, mixed)]
+    np.testing.assert_array_equal(tries[2][~mask], tries[0][~mask])
+    np.testing.assert_array_equal(tries[2][mask], tries[1][mask])

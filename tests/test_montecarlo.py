@@ -294,3 +294,25 @@ def test_a_draw_depends_only_on_seed_and_index(system):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[7])
     other, _ = draw_scenario(dist, system, 6, 7)
     assert not math.isclose(float(other.q0[0]), float(alone.q0[0]))
+
+
+@pytest.mark.slow
+def test_stalled_scenarios_are_recomputed_by_the_stiff_pair_for_any_chunking(tmp_path):
+    """Torque-limited scenarios whose start is stiff, run by the explicit pair (the stiff
+    pair is the default with a limit): those its pace check halts come back recomputed by
+    the stiff pair, marked ``stiff_rerun`` and not flagged; chunks that straddle the 4-lane
+    slices give the same bytes."""
+    spec = MonteCarloSpec(n=5, seed=3, t_final=0.05, keep=0, torque_limit=50.0,
+                          overrides=("simulation.method='dopri5'",))
+    cfg, compiled, texts = spec.resolve(), {}, []
+    for chunk in (5, 3):
+        runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk), tmp_path / str(chunk),
+                             max_lanes=4, queue_lanes=3)
+        runner._compiled = compiled
+        data = _evaluate_in_chunks(runner, chunk)
+        texts.append(runner.csv_text(data))
+    redone = data["stiff_rerun"].astype(bool)
+    assert 0 < redone.sum() < spec.n, data["accepted_steps"]
+    assert not data["inaccurate"].any() and not data["stalled"].any()
+    assert np.all(np.isfinite(data["ise"]))
+    assert texts[0] == texts[1]

@@ -1,17 +1,16 @@
-"""The Rosenbrock pair RODAS (``simulation.method = "rodas4"``): its orders on a closed form,
-its L-stability on a stiff closed form where the explicit pair cannot step, and the stiff
-torque-limited loop against scipy's implicit Radau where the explicit pair stalls."""
+"""The Rosenbrock pair RODAS (``simulation.method = "rodas4"``, and the explicit pair's stiff
+fallback): its orders on a closed form, its L-stability on a stiff closed form where the
+explicit pair cannot step, and the stiff torque-limited loop against scipy's implicit Radau
+where the explicit pair stalls."""
 import dataclasses
+import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from accuracy_cases import all_cases, integrate
-from ftsmc_jax import build_setup, resolve_config
 from ftsmc_jax.embedded_pairs import DOPRI5, RODAS4
-from ftsmc_jax.simulator import simulator
 
 
 def _slopes(e):
@@ -61,31 +60,62 @@ STIFF_TOLERANCE = 1e-6
 
 
 @pytest.mark.slow
-def test_rodas4_gets_through_the_stiff_torque_limited_loop():
-    """The stiff torque-limited start: the explicit pair is halted by its pace check
-    (``stalled``, flagged ``inaccurate``); RODAS at the default tolerance finishes unflagged
-    and agrees with scipy's Radau (rtol 1e-11) to 1e-6 rad."""
+def test_a_stiff_run_is_recomputed_by_rodas4_and_matches_radau(tmp_path):
+    """``ftsmc simulate`` on the stiff torque-limited start with the explicit pair (the
+    default with a limit is RODAS itself): alone (``stiff_fallback = "none"``) it is halted
+    by its pace check, flagged, and names the remedy; with its default fallback the run is
+    recomputed by RODAS, unflagged, ``stiff_rerun``, and agrees with scipy's Radau (rtol
+    1e-11) to 1e-6 rad."""
+    from ftsmc_experiments.cli import main
+
     ref = integrate(STIFF_LIMITED, "Radau")
     assert ref["ok"], ref["message"]
-    results = {}
-    for method in ("dopri5", "rodas4"):
-        setup = build_setup(resolve_config(overrides=[*STIFF_LIMITED.overrides(),
-                                                      f"simulation.method={method}"]))
-        results[method] = jax.jit(simulator(setup, save=True))(setup.system, setup.scenario)
-    explicit, implicit = results["dopri5"].steps, results["rodas4"].steps
-    assert bool(explicit.stalled) and bool(explicit.inaccurate)
-    assert not bool(implicit.inaccurate)
-    q = np.asarray(results["rodas4"].trajectory.outputs.q)
+    runs = {}
+    explicit_pair = ["simulation.method='dopri5'"]
+    for name, extra in (("none", [*explicit_pair, "simulation.stiff_fallback='none'"]),
+                        ("fallback", explicit_pair)):
+        sets = [a for o in [*STIFF_LIMITED.overrides(), *extra] for a in ("--set", o)]
+        assert main(["simulate", *sets, "--no-plots", "--out", str(tmp_path / name)]) == 0
+        runs[name] = (json.loads((tmp_path / name / "metrics.json").read_text())["integration"],
+                      np.load(tmp_path / name / "trajectory.npz")["q"])
+    explicit, _ = runs["none"]
+    assert explicit["stalled"] and explicit["inaccurate"] and "rodas4" in explicit["remedy"]
+    implicit, q = runs["fallback"]
+    assert implicit["method"] == "rodas4" and implicit["stiff_rerun"]
+    assert not implicit["inaccurate"] and "remedy" not in implicit
     err = float(np.abs(q - ref["q"]).max())
-    print(f"\nstiff torque-limited 0.1 s: rodas4 {int(implicit.accepted)} steps "
-          f"({int(implicit.rejected)} rejected), max |q - q_Radau| = {err:.2e}; dopri5 halted "
-          f"after {int(explicit.accepted + explicit.rejected)} attempts")
+    print(f"\nstiff torque-limited 0.1 s: rodas4 {implicit['accepted_steps']} steps "
+          f"({implicit['rejected_steps']} rejected) after {implicit['explicit_attempts']} "
+          f"explicit attempts, max |q - q_Radau| = {err:.2e}")
     assert err <= STIFF_TOLERANCE
 
 
-def test_a_stalled_explicit_run_names_the_stiff_pair_as_its_remedy():
+def test_a_stalled_run_names_the_stiff_pair_only_where_nothing_recomputed_it():
     from ftsmc_jax.simulator import stiff_remedy
 
-    assert stiff_remedy("dopri5", 0) is None
-    assert "simulation.method=rodas4" in stiff_remedy("dopri5", 3)
-    assert stiff_remedy("rodas4", 3) is None     # no further remedy to name
+    none = {"method": "dopri5", "stiff_fallback": "none"}
+    assert stiff_remedy(none, 0) is None
+    assert "simulation.method=rodas4" in stiff_remedy(none, 3)
+    assert stiff_remedy({**none, "stiff_fallback": "rodas4"}, 3) is None   # recomputed
+    assert stiff_remedy({**none, "method": "rodas4"}, 3) is None     # nothing more to name
+
+
+@pytest.mark.slow
+def test_rodas4_runs_in_float32():
+    """The torque-limited start over 0.05 s in float32 (rtol 1e-5) stays within 1e-5 rad of
+    float64 (measured 6.7e-7), unflagged."""
+    import jax
+
+    from ftsmc_jax import build_setup, resolve_config
+    from ftsmc_jax.simulator import simulator
+
+    qs = {}
+    for precision in ("float64", "float32"):
+        setup = build_setup(resolve_config(overrides=[
+            "simulation.method=rodas4", f"simulation.precision={precision}",
+            "simulation.t_final=0.05", "controller.torque_limit=50.0"]))
+        r = jax.jit(simulator(setup, save=True))(setup.system, setup.scenario)
+        assert not bool(r.steps.inaccurate), precision
+        qs[precision] = np.asarray(r.trajectory.outputs.q, np.float64)
+    assert np.all(np.isfinite(qs["float32"]))
+    assert np.abs(qs["float32"] - qs["float64"]).max() <= 1e-5

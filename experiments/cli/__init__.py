@@ -160,7 +160,7 @@ def cmd_simulate(args) -> int:
     from ftsmc_jax.builders import build_gains, build_setup
     from ftsmc_jax.config import to_toml
     from ftsmc_jax.metrics import METRIC_NAMES
-    from ftsmc_jax.simulator import describe_integration, simulator, stiff_remedy
+    from ftsmc_jax.simulator import describe_integration, simulator, stiff_fallback, stiff_remedy
 
     setup = build_setup(cfg)
     grid = setup.grid
@@ -178,6 +178,15 @@ def cmd_simulate(args) -> int:
     run = jax.jit(simulator(setup, save=True, progress=progress))
     start = time.perf_counter()
     result = jax.block_until_ready(run(setup.system, setup.scenario))
+    fallback = stiff_fallback(setup)
+    explicit = result.steps
+    if fallback is not None and bool(explicit.stalled):
+        print(f"  the explicit pair stalled at the stiff loop after "
+              f"{int(explicit.accepted + explicit.rejected):,} attempts: recomputing with "
+              f"{fallback.config['simulation']['method']}", file=sys.stderr)
+        result = jax.block_until_ready(
+            jax.jit(simulator(fallback, save=True))(setup.system, setup.scenario))
+        result = result.replace(steps=result.steps.replace(stiff_rerun=True))
     wall = time.perf_counter() - start
     if sys.stderr.isatty():
         print("\r" + " " * 60 + "\r", end="", file=sys.stderr)
@@ -199,12 +208,16 @@ def cmd_simulate(args) -> int:
     if result.steps is not None:   # error control: how the trajectory was integrated
         s = result.steps
         summary["integration"] = {
-            "method": sim["method"], "rtol": sim["rtol"], "atol": sim["atol"],
+            "method": (fallback.config if bool(s.stiff_rerun) else cfg)["simulation"]["method"],
+            "stiff_rerun": bool(s.stiff_rerun),
+            **({"explicit_attempts": int(explicit.accepted + explicit.rejected)}
+               if bool(s.stiff_rerun) else {}),
+            "rtol": sim["rtol"], "atol": sim["atol"],
             "max_steps": sim["max_steps"], "accepted_steps": int(s.accepted),
             "rejected_steps": int(s.rejected), "max_error_norm": float(s.max_error_norm),
             "min_step": float(s.min_step), "stalled": bool(s.stalled),
             "inaccurate": bool(s.inaccurate)}
-        remedy = stiff_remedy(sim["method"], int(s.stalled))
+        remedy = stiff_remedy(sim, int(s.stalled))
         if remedy:
             summary["integration"]["remedy"] = remedy
             print(f"  flagged inaccurate: {remedy}", file=sys.stderr)
