@@ -270,13 +270,14 @@ class StudyRunner:
         if not save and is_adaptive(setup):
             run = queue_runner(adaptive_pieces(setup), self.queue_lanes)
             fallback = stiff_fallback(setup)
-            rerun = fallback and queue_runner(adaptive_pieces(fallback), self.queue_lanes)
+            rerun = (queue_runner(adaptive_pieces(fallback), self.queue_lanes) if fallback
+                     else None)
 
             def streamed(system, indices):
                 scenarios, draws = jax.vmap(
                     lambda i: draw_scenario(dist, system, seed, i))(indices)
                 metrics, steps = run(system, scenarios)
-                if rerun:
+                if rerun is not None:
                     # the ones the explicit pair stalled on, again with the stiff pair
                     stalled = steps.stalled
                     metrics, steps = rerun_where(rerun, system, scenarios, stalled,

@@ -26,21 +26,29 @@ def describe_integration(sim: dict) -> str:
     return f"{sim['method']}, rtol = {sim['rtol']:g}, atol = {sim['atol']:g}"
 
 
-def stiff_fallback(setup: Setup) -> Setup | None:
-    """The setup that recomputes the trajectories the explicit pair's pace check halts
+def fallback_method(sim: dict) -> str | None:
+    """The pair that recomputes the trajectories the explicit pair's pace check halts
     (``simulation.stiff_fallback``, the stiff pair RODAS by default; docs/model.md §6), or
-    None where there is no fallback."""
-    sim = setup.config["simulation"]
+    None where there is none: another method, or ``stiff_fallback = "none"``."""
     if sim["method"] != "dopri5" or sim["stiff_fallback"] == "none":
         return None
-    cfg = {**setup.config, "simulation": {**sim, "method": sim["stiff_fallback"]}}
+    return sim["stiff_fallback"]
+
+
+def stiff_fallback(setup: Setup) -> Setup | None:
+    """The setup of ``setup``'s :func:`fallback_method` (None where there is none)."""
+    sim = setup.config["simulation"]
+    method = fallback_method(sim)
+    if method is None:
+        return None
+    cfg = {**setup.config, "simulation": {**sim, "method": method}}
     return dataclasses.replace(setup, config=cfg)
 
 
 def stiff_remedy(sim: dict, stalled: int) -> str | None:
     """What to do about trajectories the explicit pair's pace check halted and nothing
     recomputed (None if there are none)."""
-    if not stalled or sim["method"] != "dopri5" or sim["stiff_fallback"] != "none":
+    if not stalled or sim["method"] != "dopri5" or fallback_method(sim) is not None:
         return None
     return (f"{stalled} trajectory(ies) stalled: the loop turned stiff (typically one joint's "
             "torque clipped, the other's not); rerun with --set simulation.method=rodas4, the "

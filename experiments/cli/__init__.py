@@ -179,11 +179,12 @@ def cmd_simulate(args) -> int:
     start = time.perf_counter()
     result = jax.block_until_ready(run(setup.system, setup.scenario))
     fallback = stiff_fallback(setup)
-    explicit = result.steps
+    explicit, method = result.steps, sim["method"]
     if fallback is not None and bool(explicit.stalled):
+        method = fallback.config["simulation"]["method"]
         print(f"  the explicit pair stalled at the stiff loop after "
               f"{int(explicit.accepted + explicit.rejected):,} attempts: recomputing with "
-              f"{fallback.config['simulation']['method']}", file=sys.stderr)
+              f"{method}", file=sys.stderr)
         result = jax.block_until_ready(
             jax.jit(simulator(fallback, save=True))(setup.system, setup.scenario))
         result = result.replace(steps=result.steps.replace(stiff_rerun=True))
@@ -208,8 +209,7 @@ def cmd_simulate(args) -> int:
     if result.steps is not None:   # error control: how the trajectory was integrated
         s = result.steps
         summary["integration"] = {
-            "method": (fallback.config if bool(s.stiff_rerun) else cfg)["simulation"]["method"],
-            "stiff_rerun": bool(s.stiff_rerun),
+            "method": method, "stiff_rerun": bool(s.stiff_rerun),
             **({"explicit_attempts": int(explicit.accepted + explicit.rejected)}
                if bool(s.stiff_rerun) else {}),
             "rtol": sim["rtol"], "atol": sim["atol"],
