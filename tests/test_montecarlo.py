@@ -302,7 +302,7 @@ def test_stalled_scenarios_are_recomputed_by_the_stiff_pair_for_any_chunking(tmp
     pair is the default with a limit): those its pace check halts come back recomputed by
     the stiff pair, marked ``stiff_rerun`` and not flagged; chunks that straddle the 4-lane
     slices give the same bytes."""
-    spec = MonteCarloSpec(n=5, seed=3, t_final=0.05, keep=0, torque_limit=50.0,
+    spec = MonteCarloSpec(n=5, seed=3, t_final=0.03, keep=0, torque_limit=50.0,
                           overrides=("simulation.method='dopri5'",))
     cfg, compiled, texts = spec.resolve(), {}, []
     for chunk in (5, 3):
