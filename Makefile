@@ -26,11 +26,11 @@ demo: $(STAMP)
 # workers halve the wall time); one compilation cache serves both workers and the
 # subprocesses the tests start (tests/conftest.py).
 test: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not reference" \
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not reference" \
 		--durations=15
 
 test-fast: $(TEST_STAMP)
-	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 -m "not slow and not reference"
+	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not reference"
 
 # The simulator against scipy on 26 cases (computes the references: ~15 min on 2 cores; set
 # FTSMC_REFERENCE_CACHE to a folder to keep them).
