@@ -14,8 +14,12 @@ stale result). :func:`reference_solutions` computes many at once on at most 2 pr
 
 A solve that fails or runs past ``$FTSMC_REFERENCE_MAX_SECONDS`` (300) is cached as failed
 (``ok`` False, with the message and the time reached; delete its file to retry). Where one of
-the two methods fails, :func:`references_with_fallback` adds LSODA, and :func:`reference_pair`
-takes the first two that succeed. Run as a script to fill the cache and print timings::
+the two methods fails, :func:`references_with_fallback` adds LSODA, then, on a case without a
+torque limit, Radau and DOP853 in the surface chart's coordinates (``reference_loop.py``,
+``chart=True``: the |e|^(a1-1) term that stops them in plain coordinates cancelled), and on a
+torque-limited case the implicit methods with a looser absolute tolerance on the rates than
+on q (``METHODS``); :func:`reference_pair` takes the first two that succeed with different
+scipy methods. Run as a script to fill the cache and print timings::
 
     FTSMC_REFERENCE_CACHE=/tmp/ftsmc-refs python tests/accuracy_cases.py [--processes 2]
 
@@ -36,9 +40,9 @@ import time
 import numpy as np
 
 try:
-    from reference_loop import PAPER, initial_vector, make_rhs
+    from reference_loop import PAPER, initial_vector, make_rhs, velocity
 except ImportError:    # imported as tests.accuracy_cases
-    from .reference_loop import PAPER, initial_vector, make_rhs
+    from .reference_loop import PAPER, initial_vector, make_rhs, velocity
 
 #: the seed of the random cases (fixed: the cached references are keyed by the cases' values)
 CASE_SEED = 20260112
@@ -60,7 +64,28 @@ METHODS = {
     "DOP853": dict(rtol=1e-12, atol=1e-14, first_step=1e-12),
     "Radau": dict(rtol=1e-11, atol=1e-13, first_step=1e-12),
     "LSODA": dict(rtol=1e-12, atol=1e-14, first_step=1e-12),
+    # the same two methods on the surface chart's coordinates (reference_loop.py): for the
+    # cases without a torque limit whose |e|^(a1-1) term stops them in plain coordinates
+    "Radau+chart": dict(rtol=1e-11, atol=1e-13, first_step=1e-12),
+    "DOP853+chart": dict(rtol=1e-12, atol=1e-14, first_step=1e-12),
+    # the implicit methods with a looser absolute tolerance on the rates, filter and weights
+    # than on q (atol = (q, the rest)), for the torque-limited cases: with one joint clipped
+    # the free joint's torque is the difference of two ~1e9 N m terms (k5 S^b2), its rate is
+    # fixed by the rounding only to ~1e-14 rad/s, and the Newton iteration's test (a fraction
+    # of atol + rtol |y|) then fails on every other step at h ~ 1e-10 s with atol 1e-13
+    # (measured on cases 16, 17, 19 and 21: Radau, LSODA and BDF crawl or run past their
+    # time; with these settings each solves the 2 s in 2-40 s)
+    "Radau+vatol": dict(rtol=1e-11, atol=(1e-13, 1e-10), first_step=1e-12),
+    "LSODA+vatol": dict(rtol=1e-13, atol=(1e-15, 1e-11), first_step=1e-12),
+    "BDF+vatol": dict(rtol=1e-13, atol=(1e-15, 1e-11), first_step=1e-12),
 }
+CHART = "+chart"
+VATOL = "+vatol"
+
+
+def base_method(method: str) -> str:
+    """The scipy method of a ``METHODS`` entry (its name before any ``+`` variant)."""
+    return method.split("+")[0]
 PRIMARY = "DOP853"
 #: measured on "sensitive": Radau 7.8e-11 from DOP853 (LSODA 1.9e-8); Radau costs ~2-4x DOP853
 SECONDARY = "Radau"
@@ -129,8 +154,24 @@ class Case:
                 kw[ref_name] = float(g[cfg_name])
         return kw
 
-    def initial_vector(self):
-        return initial_vector(self.q0, self.dq0, PAPER["nodes"])
+    @property
+    def chart_allowed(self) -> bool:
+        """Whether the chart's methods apply (an FTSMC law, no torque limit)."""
+        return self.controller != "ntsmc" and self.torque_limit == 0
+
+    def allows(self, method: str) -> bool:
+        """Whether ``method`` applies: the chart's without a torque limit, the vector
+        tolerances with one, the plain methods everywhere."""
+        if method.endswith(CHART):
+            return self.chart_allowed
+        if method.endswith(VATOL):
+            return self.torque_limit > 0
+        return True
+
+    def initial_vector(self, chart: bool = False):
+        kw = self.reference_kwargs() if chart else {}
+        kw.pop("controller", None)
+        return initial_vector(self.q0, self.dq0, PAPER["nodes"], chart=chart, **kw)
 
     def times(self) -> np.ndarray:
         return np.linspace(0.0, self.t_final, int(round(self.t_final / SAMPLE)) + 1)
@@ -163,8 +204,10 @@ def random_cases(seed: int = CASE_SEED) -> list[Case]:
             g = [(k, tuple(float(x) for x in np.asarray(PAPER[k]) * rng.uniform(0.5, 2.0, 2)))
                  for k in GAIN_KEYS]
             # alpha1 >= 0.75: below ~0.65 the |e|^(alpha1 - 1) of (10) stalls every scipy
-            # method on the reference loop (measured: DOP853, Radau, LSODA), so no reference
-            # could judge the case; the simulator itself runs them (its surface chart)
+            # method on the plain reference loop (measured: DOP853, Radau, LSODA), and in the
+            # chart's coordinates at rtol 1e-11 they still crawl (alpha1 = 0.6: t = 1.05 of
+            # 2 s in 300 s), so no reference could judge the case; the simulator itself runs
+            # them (its surface chart)
             g += [("alpha1", float(rng.uniform(0.75, 0.9))),
                   ("beta1", float(rng.uniform(1.1, 1.5))),
                   ("alpha2", float(rng.uniform(0.55, 0.9))),
@@ -190,6 +233,22 @@ EXTRA_CASES = [SENSITIVE, TORQUE_LIMITED]
 
 def all_cases() -> list[Case]:
     return random_cases() + EXTRA_CASES
+
+
+#: cases whose solution no double-precision integration determines to their end, judged up to
+#: this time (s). 17-limit: from ~1.2 s an unstable oscillatory mode of the loop (eigenvalues
+#: 6.5 +- 1530i 1/s at 1.2 s, 138 +- 1250i at 1.35 s) amplifies the rounding: from the same
+#: state at 1.05 s DOP853 at rtol 1e-13 and 1e-14 ends 2.1e-7 rad apart, and a 1e-14 rad
+#: nudge of q1 grows to 1.2e-6; nine scipy runs (Radau, LSODA and BDF at three settings each)
+#: agree pairwise within 7e-9 rad up to 1.30 s and are 4e-6 to 7e-6 apart at 2 s.
+JUDGED_UNTIL = {"17-limit": 1.3}
+
+
+def judged_samples(case: Case) -> int:
+    """How many of the case's samples (from t = 0) a reference can judge."""
+    times = case.times()
+    until = JUDGED_UNTIL.get(case.name)
+    return len(times) if until is None else int(np.sum(times <= until + 1e-12))
 
 
 # ------------------------------------------------------------------------ scipy references
@@ -227,7 +286,8 @@ def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict
     message and the time reached."""
     from scipy.integrate import solve_ivp
 
-    rhs, _ = make_rhs(**case.reference_kwargs())
+    chart = method.endswith(CHART)
+    rhs, _ = make_rhs(**case.reference_kwargs(), chart=chart)
     start = time.perf_counter()
     calls = [0, 0.0]
 
@@ -238,9 +298,14 @@ def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict
             raise _OutOfTime
         return rhs(t, y)
 
+    settings = dict(METHODS[method])
+    y0 = case.initial_vector(chart)
+    if isinstance(settings["atol"], tuple):     # (q, the rest of the state)
+        atol_q, atol_rest = settings["atol"]
+        settings["atol"] = np.r_[[atol_q] * 2, [atol_rest] * (len(y0) - 2)]
     try:
-        sol = solve_ivp(timed_rhs, (0.0, case.t_final), case.initial_vector(), method=method,
-                        t_eval=case.times(), **METHODS[method])
+        sol = solve_ivp(timed_rhs, (0.0, case.t_final), y0, method=base_method(method),
+                        t_eval=case.times(), **settings)
         message = "" if sol.status == 0 else str(sol.message)
     except _OutOfTime:
         sol, message = None, f"ran past {max_seconds:g} s"
@@ -248,7 +313,9 @@ def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict
     if message:
         return dict(ok=False, message=message, seconds=elapsed, nfev=calls[0],
                     t_reached=calls[1], max_seconds=max_seconds)
-    return dict(ok=True, t=sol.t, q=sol.y[:2].T.copy(), dq=sol.y[2:4].T.copy(),
+    kw = {k: v for k, v in case.reference_kwargs().items() if k != "controller"}
+    dq = np.array([velocity(t, y, chart, **kw) for t, y in zip(sol.t, sol.y.T)])
+    return dict(ok=True, t=sol.t, q=sol.y[:2].T.copy(), dq=dq,
                 seconds=elapsed, nfev=sol.nfev, njev=sol.njev, nlu=sol.nlu)
 
 
@@ -320,26 +387,49 @@ def reference_solutions(cases, methods=(PRIMARY, SECONDARY), processes: int = 2)
 
 
 #: the methods in order of preference; a case's reference pair is the first two that succeed
-METHOD_ORDER = (PRIMARY, SECONDARY, "LSODA")
+#: with different scipy methods
+METHOD_ORDER = (PRIMARY, SECONDARY, "LSODA", "Radau+chart", "DOP853+chart", "Radau+vatol",
+                "LSODA+vatol", "BDF+vatol")
+
+
+def _solved_by(res, case) -> list[str]:
+    """The distinct scipy methods (``base_method``) that solved ``case``, in order."""
+    out = []
+    for m in METHOD_ORDER:
+        r = res.get((case.name, m))
+        if r is not None and r["ok"] and base_method(m) not in out:
+            out.append(base_method(m))
+    return out
 
 
 def references_with_fallback(cases, processes: int = 2) -> dict:
-    """{(case name, method): result} for the primary and secondary method on every case, and
-    for the third (LSODA) where exactly one of them failed (it could not make a pair where
-    both did)."""
+    """{(case name, method): result} for the primary and secondary method on every case, then
+    for each further method of ``METHOD_ORDER`` on the cases that still lack two different
+    scipy methods' solutions and that the method applies to (``Case.allows``): LSODA where
+    exactly one of the first two failed (with none it could not make a pair), the chart's
+    methods, the vector tolerances."""
     res = reference_solutions(cases, (PRIMARY, SECONDARY), processes=processes)
-    short = [c for c in cases
-             if res[(c.name, PRIMARY)]["ok"] + res[(c.name, SECONDARY)]["ok"] == 1]
-    if short:
-        res.update(reference_solutions(short, (METHOD_ORDER[2],), processes=processes))
+    for m in METHOD_ORDER[2:]:
+        def wanted(c):
+            got = _solved_by(res, c)
+            if len(got) >= 2 or base_method(m) in got or not c.allows(m):
+                return False
+            return len(got) == 1 if m == "LSODA" else True
+        short = [c for c in cases if wanted(c)]
+        if short:
+            res.update(reference_solutions(short, (m,), processes=processes))
     return res
 
 
 def reference_pair(case: Case, results: dict):
     """``(method_a, q_a, method_b, q_b)`` from the first two methods of ``METHOD_ORDER`` that
-    solved ``case``, or None where fewer than two did."""
-    good = [(m, results[(case.name, m)]["q"]) for m in METHOD_ORDER
-            if (case.name, m) in results and results[(case.name, m)]["ok"]]
+    solved ``case`` with different scipy methods, or None where fewer than two did."""
+    good, bases = [], set()
+    for m in METHOD_ORDER:
+        r = results.get((case.name, m))
+        if r is not None and r["ok"] and base_method(m) not in bases:
+            good.append((m, r["q"]))
+            bases.add(base_method(m))
     if len(good) < 2:
         return None
     return (*good[0], *good[1])

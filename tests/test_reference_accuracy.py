@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 
 from accuracy_cases import (METHOD_ORDER, PRIMARY, TORQUE_LIMIT, Case, all_cases,
-                            reference_pair, reference_solution, references_with_fallback)
+                            judged_samples, reference_pair, reference_solution,
+                            references_with_fallback)
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
 
-from ftsmc_jax.simulator import simulator as configured_simulator
+from ftsmc_jax.simulator import simulator as configured_simulator, stiff_fallback
 
 #: the accuracy target at the adaptive stepper's default tolerance (rad, max over 2 s)
 TARGET = 1e-5
@@ -41,10 +42,22 @@ def inaccurate_flags(result, count):
     return np.zeros(count, bool)
 
 
+def stalled_flags(result, count):
+    """The per-trajectory ``stalled`` flags (the explicit pair's pace check), all False where
+    the run has none."""
+    stalled = getattr(getattr(result, "steps", None), "stalled", None)
+    if stalled is None:
+        return np.zeros(count, bool)
+    return np.broadcast_to(np.asarray(stalled, bool), (count,))
+
+
 def simulate(cases, extra=()):
     """q (N, 2) at the 1 ms samples and the ``inaccurate`` flag of every case, run as one
     vmapped batch per structure (same controller, torque limit on/off and horizon: the cases
-    of a batch differ only in array values, the gains included, so systems are stacked)."""
+    of a batch differ only in array values, the gains included, so systems are stacked).
+    As a user's run integrates them: a trajectory the explicit pair's pace check halts is
+    recomputed by the configured stiff fallback, as ``ftsmc simulate`` and Monte Carlo
+    studies do (``simulation.stiff_fallback``)."""
     groups = {}
     for i, c in enumerate(cases):
         groups.setdefault(c.structure, []).append(i)
@@ -55,9 +68,20 @@ def simulate(cases, extra=()):
         s0 = setups[0]
         run = jax.jit(jax.vmap(make_run(s0), in_axes=(0, 0)))
         systems = jax.tree_util.tree_map(lambda *a: np.stack(a), *[s.system for s in setups])
-        result = run(systems, stack_scenarios([s.scenario for s in setups]))
-        qs = np.asarray(result.trajectory.outputs.q)
-        fl = inaccurate_flags(result, len(idx))
+        scenarios = stack_scenarios([s.scenario for s in setups])
+        result = run(systems, scenarios)
+        qs = np.array(result.trajectory.outputs.q)
+        fl = np.array(inaccurate_flags(result, len(idx)))
+        stalled = np.flatnonzero(stalled_flags(result, len(idx)))
+        fallback = stiff_fallback(s0)
+        if fallback is not None and stalled.size:
+            pick = functools.partial(jax.tree_util.tree_map, lambda a: np.asarray(a)[stalled])
+            rerun = jax.jit(jax.vmap(make_run(fallback), in_axes=(0, 0)))(
+                pick(systems), pick(scenarios))
+            qs[stalled] = np.asarray(rerun.trajectory.outputs.q)
+            fl[stalled] = inaccurate_flags(rerun, stalled.size)
+            print(f"\n  recomputed by {fallback.config['simulation']['method']} (stalled): "
+                  + ", ".join(cases[idx[j]].name for j in stalled))
         for j, i in enumerate(idx):
             q[i], flags[i] = qs[j], bool(fl[j])
     return q, flags
@@ -76,7 +100,10 @@ JUDGED_SHARE = 2 / 3
 
 
 def _gaps():
-    return {name: (None if p is None else (p[0], p[2], float(np.abs(p[1] - p[3]).max())))
+    """{case name: (method_a, method_b, max |q_a - q_b| over the judged samples) or None}."""
+    n = {c.name: judged_samples(c) for c in all_cases()}
+    return {name: (None if p is None else
+                   (p[0], p[2], float(np.abs(p[1] - p[3])[:n[name]].max())))
             for name, p in _references().items()}
 
 
@@ -87,7 +114,7 @@ def test_scipy_references_agree_across_methods():
     the 1e-5 target), so the references can judge the simulator; at least 2/3 of the cases
     have such a pair."""
     gaps = _gaps()
-    print("\nmax |q_a - q_b| over 2 s: " + ", ".join(
+    print("\nmax |q_a - q_b| over 2 s (JUDGED_UNTIL: less): " + ", ".join(
         f"{k} " + ("no pair" if v is None else f"{v[0]}/{v[1]} {v[2]:.1e}")
         for k, v in gaps.items()))
     missing = [k for k, v in gaps.items() if v is None]
@@ -98,13 +125,14 @@ def test_scipy_references_agree_across_methods():
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met: 7 of 26 cases have no two-method scipy "
-                   "reference (01: Radau and LSODA fail; 13, 15: the |e|^(a1-1) term stops "
-                   "DOP853 and Radau; 16, 17, 19, 21: the torque-limited loop turns stiff, "
-                   "DOP853 crawls and Radau runs past its time; BENCHMARKS.md, error control)")
 def test_every_case_has_a_two_method_reference():
-    missing = [k for k, v in _gaps().items() if v is None]
+    """Every case is judged: two different scipy methods solve it (in plain coordinates, in
+    the surface chart's, or with the rates' looser absolute tolerance; accuracy_cases.py)
+    and agree to 1e-7 rad over its judged samples (2 s; 17-limit to 1.3 s, JUDGED_UNTIL)."""
+    gaps = _gaps()
+    missing = [k for k, v in gaps.items() if v is None]
     assert not missing, missing
+    assert all(v[2] <= REFERENCE_AGREEMENT for v in gaps.values()), gaps
 
 
 def _judged(cases):
@@ -113,18 +141,20 @@ def _judged(cases):
     refs = _references()
     out = {}
     for c in cases:
-        pair = refs[c.name]
-        ok = pair is not None and np.abs(pair[1] - pair[3]).max() <= REFERENCE_AGREEMENT
-        out[c.name] = pair[1] if ok else None
+        pair, n = refs[c.name], judged_samples(c)
+        ok = pair is not None and np.abs(pair[1] - pair[3])[:n].max() <= REFERENCE_AGREEMENT
+        out[c.name] = pair[1][:n] if ok else None
     return out
 
 
 def _errors(cases, extra=()):
-    """{case name: (max |q - q_ref| over 2 s or None without a reference, inaccurate)}."""
+    """{case name: (max |q - q_ref| over 2 s (less where JUDGED_UNTIL says) or None without
+    a reference, inaccurate)}."""
     refs = _judged(cases)
     q, flags = simulate(cases, extra=extra)
-    return {c.name: (None if refs[c.name] is None else float(np.abs(qc - refs[c.name]).max()),
-                     flagged) for c, qc, flagged in zip(cases, q, flags)}
+    return {c.name: (None if refs[c.name] is None else
+                     float(np.abs(qc[:len(refs[c.name])] - refs[c.name]).max()), flagged)
+            for c, qc, flagged in zip(cases, q, flags)}
 
 
 @functools.lru_cache(maxsize=None)
@@ -145,7 +175,7 @@ def test_default_tolerance_within_target_or_flagged():
     max |q - q_ref| over 2 s <= 1e-5 rad, or the run is flagged ``inaccurate`` (never
     silently off); at least 2/3 of the cases are judged."""
     errors = _default_errors()
-    _show("default: max |q - q_ref| over 2 s", errors)
+    _show("default: max |q - q_ref| over 2 s (JUDGED_UNTIL: less)", errors)
     unjudged = [k for k, (e, _) in errors.items() if e is None]
     bad = {k: e for k, (e, f) in errors.items() if e is not None and not (e <= TARGET or f)}
     assert len(unjudged) <= len(errors) * (1 - JUDGED_SHARE), f"too few judged: {unjudged}"
@@ -160,9 +190,11 @@ ROUNDING_FLOOR = 1e-11
 @pytest.mark.slow
 @pytest.mark.reference
 @pytest.mark.xfail(strict=True, reason="not met decade by decade: from rtol 1e-9 to the "
-                   "default the error falls less than 5x on cases 05, 07, 10 and 18 (it falls "
-                   "34x-730x over two decades on all but 18, which stays at ~1e-8 rad where a "
-                   "clipped torque switches from -50 to +50 N m; BENCHMARKS.md, error control)")
+                   "default the error falls less than 5x on 10 of the 26 cases, 05, 07, 10, "
+                   "11, 15 (1.7x-4.8x) and the torque-limited 17-21 (1.0x-3.2x), where the "
+                   "clip switches are not located as events (case 18 run alone stays at "
+                   "1.1e-8 rad from rtol 1e-10 to 1e-12; BENCHMARKS.md, 'Every accuracy case "
+                   "referenced')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
@@ -225,11 +257,53 @@ def test_rodas4_gets_through_every_torque_limited_case():
     q, flags = simulate(cases, extra=["simulation.method=rodas4"])
     shown, off = [], {}
     for c, qc, flagged in zip(cases, q, flags):
-        errs = {m: float(np.abs(qc - r["q"]).max()) for m in METHOD_ORDER
+        n = judged_samples(c)
+        errs = {m: float(np.abs(qc - r["q"])[:n].max()) for m in METHOD_ORDER
                 if (r := load(c, m)) is not None and r["ok"]}
         shown.append(f"{c.name} " + (", ".join(f"{m} {e:.1e}" for m, e in errs.items())
                                     or "no scipy solution") + (" (inaccurate)" if flagged else ""))
         if flagged or any(not e <= TARGET for e in errs.values()):
             off[c.name] = (flagged, errs)
-    print("\nrodas4, torque-limited cases, max |q - q_scipy| over 2 s: " + "; ".join(shown))
+    print("\nrodas4, torque-limited cases, max |q - q_scipy| over 2 s (JUDGED_UNTIL: less): "
+          + "; ".join(shown))
     assert not off, off
+
+
+# ------------------------------------------------------------ the reference's surface chart
+@pytest.mark.parametrize("controller", ["ftsmc-rbf", "ftsmc"])
+def test_reference_chart_is_the_same_ode_in_other_coordinates(controller):
+    """The chart's right-hand side (``reference_loop.make_rhs(chart=True)``) is the plain one
+    in the coordinates ``p = q' + chart_offset``: the same q', filter and weight rates, and
+    ``p' = q'' + d/dt chart_offset`` (central differences along the flow), at random states
+    with every error component away from zero (where the offset is smooth)."""
+    from reference_loop import chart_offset, make_rhs, velocity
+
+    kw = dict(err=(0.25, -0.1, 0.15), A=2.0, k2=(7.0, 30.0), a1=0.7)
+    plain, _ = make_rhs(controller, **kw)
+    chart, _ = make_rhs(controller, chart=True, **kw)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        t = float(rng.uniform(0.0, 2.0))
+        y = rng.normal(size=38) * 0.3
+        y[:2] = np.array([0.14 * np.sin(t / 2), 0.14 * np.cos(t / 2)]) + rng.choice(
+            [-1, 1], 2) * rng.uniform(0.05, 0.5, 2)
+        y[4:6] = y[2:4] + rng.normal(size=2) * 1e-4    # filter near q': moderate q''
+        yc = y.copy()
+        yc[2:4] = y[2:4] + chart_offset(t, y[:2], **kw)
+        np.testing.assert_allclose(velocity(t, yc, chart=True, **kw), y[2:4], rtol=0,
+                                   atol=1e-14)
+        f, fc = plain(t, y), chart(t, yc)
+        h = 1e-6
+        doff = (chart_offset(t + h, y[:2] + h * f[:2], **kw)
+                - chart_offset(t - h, y[:2] - h * f[:2], **kw)) / (2 * h)
+        np.testing.assert_allclose(fc[:2], f[:2], rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(fc[2:4], f[2:4] + doff, rtol=0,
+                                   atol=1e-12 * (1 + np.abs(f[2:4]).max()))
+        np.testing.assert_allclose(fc[4:], f[4:], rtol=1e-9, atol=1e-9 * np.abs(f[4:]).max())
+
+
+def test_reference_chart_refuses_a_torque_limit():
+    from reference_loop import make_rhs
+
+    with pytest.raises(ValueError, match="torque limit"):
+        make_rhs("ftsmc-rbf", chart=True, torque_limit=50.0)
