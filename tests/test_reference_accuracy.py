@@ -2,10 +2,10 @@
 torque limit of the independent reference loop against the JAX simulator.
 
 The 26-case checks are marked ``reference`` and left out of ``make test`` (their scipy
-references take ~15 min on 2 cores): ``make test-reference`` runs them.
+references take ~25 min on 2 cores): ``make test-reference`` runs them.
 
 The scipy references are cached in ``$FTSMC_REFERENCE_CACHE`` (default: a temporary directory
-per session; computing all 26 cases with both methods takes ~15 min on 2 cores, so point it
+per session; computing every method all 26 cases need takes ~25 min on 2 cores, so point it
 at a directory that persists, e.g. ``FTSMC_REFERENCE_CACHE=/tmp/ftsmc-refs``).
 """
 import functools
@@ -191,10 +191,10 @@ ROUNDING_FLOOR = 1e-11
 @pytest.mark.reference
 @pytest.mark.xfail(strict=True, reason="not met decade by decade: from rtol 1e-9 to the "
                    "default the error falls less than 5x on 10 of the 26 cases, 05, 07, 10, "
-                   "11, 15 (1.7x-4.8x) and the torque-limited 17-21 (1.0x-3.2x), where the "
-                   "clip switches are not located as events (case 18 run alone stays at "
-                   "1.1e-8 rad from rtol 1e-10 to 1e-12; BENCHMARKS.md, 'Every accuracy case "
-                   "referenced')")
+                   "11, 15 (1.7x-4.8x) and the torque-limited 17-21 (1.0x-3.2x); case 18 "
+                   "run alone stays at 1.1e-8 rad from rtol 1e-10 to 1e-12, an error made "
+                   "where an error component crosses zero with the other joint clipped "
+                   "(BENCHMARKS.md, 'Every accuracy case referenced')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
@@ -307,3 +307,20 @@ def test_reference_chart_refuses_a_torque_limit():
 
     with pytest.raises(ValueError, match="torque limit"):
         make_rhs("ftsmc-rbf", chart=True, torque_limit=50.0)
+
+
+def test_a_reference_pair_is_two_different_scipy_methods():
+    """The pair that judges a case comes from two different scipy methods: the same method in
+    other coordinates or with other tolerances is not a second opinion (Radau runs damp the
+    same modes alike, BENCHMARKS.md)."""
+    case = all_cases()[0]
+    q = {m: np.full((3, 2), float(i)) for i, m in enumerate(METHOD_ORDER)}
+
+    def results(ok):
+        return {(case.name, m): {"ok": m in ok, "q": q[m]} for m in METHOD_ORDER}
+
+    a, qa, b, qb = reference_pair(case, results({"Radau", "Radau+vatol", "BDF+vatol"}))
+    assert (a, b) == ("Radau", "BDF+vatol") and qa is q["Radau"] and qb is q["BDF+vatol"]
+    assert reference_pair(case, results({"Radau", "Radau+chart", "Radau+vatol"})) is None
+    assert reference_pair(case, results({"DOP853", "Radau+chart"}))[::2] == ("DOP853",
+                                                                          "Radau+chart")
