@@ -192,9 +192,10 @@ ROUNDING_FLOOR = 1e-11
 @pytest.mark.xfail(strict=True, reason="not met decade by decade: from rtol 1e-9 to the "
                    "default the error falls less than 5x on 10 of the 26 cases, 05, 07, 10, "
                    "11, 15 (1.7x-4.8x) and the torque-limited 17-21 (1.0x-3.2x); case 18 "
-                   "run alone stays at 1.1e-8 rad from rtol 1e-10 to 1e-12, an error made "
-                   "where an error component crosses zero with the other joint clipped "
-                   "(BENCHMARKS.md, 'Every accuracy case referenced')")
+                   "run alone stays at 1.1e-8 rad from rtol 1e-10 to 1e-12: where e2 crosses "
+                   "zero with joint 1 clipped, the singular term of (10) briefly clips joint "
+                   "2 too, inside a step whose chart does not see it (BENCHMARKS.md, 'Every "
+                   "accuracy case referenced')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
