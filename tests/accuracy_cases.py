@@ -170,7 +170,6 @@ class Case:
 
     def initial_vector(self, chart: bool = False):
         kw = self.reference_kwargs() if chart else {}
-        kw.pop("controller", None)
         return initial_vector(self.q0, self.dq0, PAPER["nodes"], chart=chart, **kw)
 
     def times(self) -> np.ndarray:
@@ -313,8 +312,10 @@ def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict
     if message:
         return dict(ok=False, message=message, seconds=elapsed, nfev=calls[0],
                     t_reached=calls[1], max_seconds=max_seconds)
-    kw = {k: v for k, v in case.reference_kwargs().items() if k != "controller"}
-    dq = np.array([velocity(t, y, chart, **kw) for t, y in zip(sol.t, sol.y.T)])
+    dq = sol.y[2:4].T.copy()
+    if chart:   # the state holds p: q' = p - chart_offset, sample by sample
+        kw = case.reference_kwargs()
+        dq = np.array([velocity(t, y, chart, **kw) for t, y in zip(sol.t, sol.y.T)])
     return dict(ok=True, t=sol.t, q=sol.y[:2].T.copy(), dq=dq,
                 seconds=elapsed, nfev=sol.nfev, njev=sol.njev, nlu=sol.nlu)
 
@@ -392,14 +393,21 @@ METHOD_ORDER = (PRIMARY, SECONDARY, "LSODA", "Radau+chart", "DOP853+chart", "Rad
                 "LSODA+vatol", "BDF+vatol")
 
 
-def _solved_by(res, case) -> list[str]:
-    """The distinct scipy methods (``base_method``) that solved ``case``, in order."""
-    out = []
+def _solutions(res, case) -> list[tuple[str, np.ndarray]]:
+    """``(method, q)`` of the first success of each distinct scipy method (``base_method``)
+    on ``case``, in ``METHOD_ORDER``."""
+    out, bases = [], set()
     for m in METHOD_ORDER:
         r = res.get((case.name, m))
-        if r is not None and r["ok"] and base_method(m) not in out:
-            out.append(base_method(m))
+        if r is not None and r["ok"] and base_method(m) not in bases:
+            out.append((m, r["q"]))
+            bases.add(base_method(m))
     return out
+
+
+def _solved_by(res, case) -> list[str]:
+    """The distinct scipy methods that solved ``case``, in order."""
+    return [base_method(m) for m, _ in _solutions(res, case)]
 
 
 def references_with_fallback(cases, processes: int = 2) -> dict:
@@ -424,12 +432,7 @@ def references_with_fallback(cases, processes: int = 2) -> dict:
 def reference_pair(case: Case, results: dict):
     """``(method_a, q_a, method_b, q_b)`` from the first two methods of ``METHOD_ORDER`` that
     solved ``case`` with different scipy methods, or None where fewer than two did."""
-    good, bases = [], set()
-    for m in METHOD_ORDER:
-        r = results.get((case.name, m))
-        if r is not None and r["ok"] and base_method(m) not in bases:
-            good.append((m, r["q"]))
-            bases.add(base_method(m))
+    good = _solutions(results, case)
     if len(good) < 2:
         return None
     return (*good[0], *good[1])

@@ -32,23 +32,15 @@ def make_run(setup):
     return configured_simulator(setup, save=True)
 
 
-def inaccurate_flags(result, count):
-    """The per-trajectory ``inaccurate`` flags of a batched result (all False where the run
-    reports none, as the fixed grid does)."""
+def lane_flags(result, name, count):
+    """The per-trajectory flag ``name`` (``inaccurate``, ``stalled``) of a batched result,
+    from its step statistics or its metrics; all False where the run reports none, as the
+    fixed grid does."""
     for source in (getattr(result, "steps", None), result.metrics):
-        flag = getattr(source, "inaccurate", None)
+        flag = getattr(source, name, None)
         if flag is not None:
             return np.broadcast_to(np.asarray(flag, bool), (count,))
     return np.zeros(count, bool)
-
-
-def stalled_flags(result, count):
-    """The per-trajectory ``stalled`` flags (the explicit pair's pace check), all False where
-    the run has none."""
-    stalled = getattr(getattr(result, "steps", None), "stalled", None)
-    if stalled is None:
-        return np.zeros(count, bool)
-    return np.broadcast_to(np.asarray(stalled, bool), (count,))
 
 
 def simulate(cases, extra=()):
@@ -71,15 +63,15 @@ def simulate(cases, extra=()):
         scenarios = stack_scenarios([s.scenario for s in setups])
         result = run(systems, scenarios)
         qs = np.array(result.trajectory.outputs.q)
-        fl = np.array(inaccurate_flags(result, len(idx)))
-        stalled = np.flatnonzero(stalled_flags(result, len(idx)))
+        fl = np.array(lane_flags(result, "inaccurate", len(idx)))
+        stalled = np.flatnonzero(lane_flags(result, "stalled", len(idx)))
         fallback = stiff_fallback(s0)
         if fallback is not None and stalled.size:
             pick = functools.partial(jax.tree_util.tree_map, lambda a: np.asarray(a)[stalled])
             rerun = jax.jit(jax.vmap(make_run(fallback), in_axes=(0, 0)))(
                 pick(systems), pick(scenarios))
             qs[stalled] = np.asarray(rerun.trajectory.outputs.q)
-            fl[stalled] = inaccurate_flags(rerun, stalled.size)
+            fl[stalled] = lane_flags(rerun, "inaccurate", stalled.size)
             print(f"\n  recomputed by {fallback.config['simulation']['method']} (stalled): "
                   + ", ".join(cases[idx[j]].name for j in stalled))
         for j, i in enumerate(idx):
@@ -138,13 +130,9 @@ def test_every_case_has_a_two_method_reference():
 def _judged(cases):
     """The reference of each case whose two scipy methods agree (None: the case is unjudged;
     test_scipy_references_agree_across_methods names it)."""
-    refs = _references()
-    out = {}
-    for c in cases:
-        pair, n = refs[c.name], judged_samples(c)
-        ok = pair is not None and np.abs(pair[1] - pair[3])[:n].max() <= REFERENCE_AGREEMENT
-        out[c.name] = pair[1][:n] if ok else None
-    return out
+    refs, gaps = _references(), _gaps()
+    return {c.name: (refs[c.name][1][:judged_samples(c)] if gaps[c.name] is not None
+                     and gaps[c.name][2] <= REFERENCE_AGREEMENT else None) for c in cases}
 
 
 def _errors(cases, extra=()):
