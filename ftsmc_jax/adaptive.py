@@ -9,7 +9,10 @@ estimate), measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` 
 state (arm, velocity filter, network weights), accepts the step when the norm is <= 1 and
 proposes the next step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h *
 safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejected step is
-retried from the same state with a smaller step.
+retried from the same state with a smaller step. An accepted step across a kink of the law (a
+zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
+Hoelder-continuous) is retried as a step that ends at the kink: the error estimate is not to
+be trusted across it (``_KINK_MARGIN``).
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
 in every stage, chart controllers are stepped in the surface chart, and the metrics are
@@ -150,6 +153,27 @@ _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
 _PACE_GRACE = 10
 
 
+#: a kink of the law (a zero crossing of ``Controller.kinks``) inside an accepted step, more
+#: than this fraction of the step from either end, sends the step back to end at the kink.
+#: Why: across a point where the right-hand side is only Hoelder-continuous (sig(S)^a2 of (9)
+#: at S = 0) the pair's error estimate misses much of the error, by a factor that depends on
+#: where the kink falls among the stages (measured, case 15 of the accuracy cases at rtol
+#: 1e-11: one step straddling the S2 crossing made a velocity error of 3.3e-8 rad/s with an
+#: error norm <= 1, 100 times the tolerance); with the kink at a step's end the error follows
+#: the tolerance (BENCHMARKS.md, error control). A kink within the margin moves the error by
+#: about margin^(1 + a) of a straddling step's (the margin is a choice, not tuned).
+_KINK_MARGIN = 0.05
+
+
+def kink_fraction(k0, k1):
+    """The first zero crossing of the kink values ``k0 -> k1`` (at a step's start and end) as a
+    fraction of the step, by linear interpolation; 1 where none changes sign (a value that
+    starts at zero, as after a landed step, is no crossing)."""
+    cross = (k0 * k1 < 0)
+    theta = jnp.where(cross, k0 / jnp.where(cross, k0 - k1, 1.0), 1.0)
+    return jnp.min(theta, initial=1.0)
+
+
 def sample_count(t_final: float, save_every: float) -> int:
     """Samples of a run, t = 0 and t_final included."""
     return int(round(t_final / save_every)) + 1
@@ -172,10 +196,12 @@ class AdaptiveLoop(NamedTuple):
 def adaptive_loop(t_final: float, save_every: float,
                   metric_config: MetricConfig = MetricConfig(),
                   tolerances: Tolerances = Tolerances(), method: EmbeddedPair = DOPRI5, *,
-                  save: bool = False, buffered: bool = False) -> AdaptiveLoop:
+                  save: bool = False, buffered: bool = False,
+                  land_on_kinks: bool = True) -> AdaptiveLoop:
     """The pieces of the loop (:class:`AdaptiveLoop`) with the embedded pair ``method``
     (``ftsmc_jax.embedded_pairs``); ``buffered``: samples in a buffer carried by the loop (the
-    scan of the differentiable loop) rather than one slot."""
+    scan of the differentiable loop) rather than one slot; ``land_on_kinks``: steps end at the
+    law's kinks (``_KINK_MARGIN``)."""
     steady_start = metric_config.steady_start(t_final)
     n_samples = sample_count(t_final, save_every)
     tol = tolerances
@@ -242,6 +268,13 @@ def adaptive_loop(t_final: float, save_every: float,
         finite = jnp.isfinite(norm)
         at_floor = h <= tol.h_min
         accept = (finite & (norm <= 1.0)) | at_floor
+        # a kink of the law inside the step (_KINK_MARGIN): retry with the step ending at it;
+        # a decision like the step size, so held constant under differentiation
+        theta = jax.lax.stop_gradient(kink_fraction(system.controller.kinks(out_start),
+                                                    system.controller.kinks(out_end)))
+        land = (accept & (theta > _KINK_MARGIN) & (theta < 1 - _KINK_MARGIN) & ~at_floor
+                & land_on_kinks)
+        accept = accept & ~land
         if decision is not None:
             accept = decision[1]
         # PI proposal after an accepted step; a plain shrink after a rejected one
@@ -251,7 +284,7 @@ def adaptive_loop(t_final: float, save_every: float,
         shrink = tol.safety * safe_norm ** (-1 / k_err)
         factor = jnp.clip(jnp.where(accept, grow, jnp.minimum(shrink, 1.0)),
                           tol.factor_min, tol.factor_max)
-        h_next = jnp.maximum(h * factor, tol.h_min)
+        h_next = jnp.maximum(jnp.where(land, theta * h, h * factor), tol.h_min)
         t1 = t + h
         new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
                                           out_start, out_end, y1)
@@ -341,8 +374,12 @@ def make_adaptive_simulator(t_final: float, save_every: float,
     finite difference can check it."""
     n_samples = sample_count(t_final, save_every)
     buffered = differentiable or replay     # samples in a buffer carried by the scan
+    # The differentiable loop does not land on kinks: a stage on one (S ~ 0) puts the
+    # unbounded rate of sig(S)^a2 into the pathwise derivative of the step, which central
+    # differences then cannot follow (measured: 2.9e-2 relative against 1e-4 without landing,
+    # tests/test_adaptive.py); it keeps the error estimate's blind spot there instead.
     loop = adaptive_loop(t_final, save_every, metric_config, tolerances, method, save=save,
-                         buffered=buffered)
+                         buffered=buffered, land_on_kinks=not buffered)
     tol = tolerances
 
     def run(system: System, scenario: Scenario, replayed=None) -> Rollout:

@@ -177,13 +177,13 @@ ROUNDING_FLOOR = 1e-11
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met decade by decade: from rtol 1e-9 to the "
-                   "default the error falls less than 5x on 10 of the 26 cases, 05, 07, 10, "
-                   "11, 15 (1.7x-4.8x) and the torque-limited 17-21 (1.0x-3.2x); case 18 "
-                   "run alone stays at 1.1e-8 rad from rtol 1e-10 to 1e-12: where e2 crosses "
-                   "zero with joint 1 clipped, the singular term of (10) briefly clips joint "
-                   "2 too, inside a step whose chart does not see it (BENCHMARKS.md, 'Every "
-                   "accuracy case referenced')")
+@pytest.mark.xfail(strict=True, reason="not met decade by decade: with steps landed on the "
+                   "law's kinks the default's errors are 7x smaller (largest 8.5e-9 rad), but "
+                   "from rtol 1e-9 the error falls less than 5x on 13 of the 26 cases; on 00, "
+                   "19, 20, 21 a 5x cut is below their references' own disagreement, 03, 12, "
+                   "23 make their error in the stiff start, where the explicit pair's steps "
+                   "follow its stability rather than the tolerance (BENCHMARKS.md, 'Steps "
+                   "landed on the law's kinks')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
@@ -313,3 +313,40 @@ def test_a_reference_pair_is_two_different_scipy_methods():
     assert reference_pair(case, results({"Radau", "Radau+chart", "Radau+vatol"})) is None
     assert reference_pair(case, results({"DOP853", "Radau+chart"}))[::2] == ("DOP853",
                                                                           "Radau+chart")
+
+
+# ------------------------------------------------------------ kinks of the law (S = 0)
+def test_a_step_across_a_reaching_instant_ends_at_it():
+    """Case 15's first 5 ms: S2 reaches zero at t = 3.951 ms, where sig(S)^a2 of (9) is only
+    Hoelder-continuous. At rtol 1e-10 the error-controlled loop lands a step on the crossing
+    instead of accepting one across it, whose error estimate misses most of its error
+    (measured: velocity error at 5 ms 1.9e-7 rad/s with a step across it, 7.1e-9 landed;
+    adaptive.py, _KINK_MARGIN). Against DOP853 at rtol 1e-13 on the reference loop's chart."""
+    import dataclasses
+
+    from scipy.integrate import solve_ivp
+
+    from ftsmc_jax.adaptive import Tolerances, kink_fraction, make_adaptive_simulator
+    from reference_loop import make_rhs, velocity
+
+    np.testing.assert_allclose(kink_fraction(np.array([2.0, -1.0, 0.0]),
+                                             np.array([-2.0, 3.0, 1.0])), 0.25)
+    assert float(kink_fraction(np.array([1.0, 0.0]), np.array([2.0, -1.0]))) == 1.0
+
+    t_final = 0.005
+    case = dataclasses.replace(next(c for c in all_cases() if c.name == "15-gains"),
+                               t_final=t_final)
+    kw = case.reference_kwargs()
+    rhs, _ = make_rhs(**kw, chart=True)
+    ref = solve_ivp(rhs, (0.0, t_final), case.initial_vector(chart=True), method="DOP853",
+                    rtol=1e-13, atol=1e-15, first_step=1e-12).y[:, -1]
+    s = build_setup(resolve_config(overrides=case.overrides()))
+    run = make_adaptive_simulator(t_final, t_final, s.metric_config,
+                                  Tolerances(rtol=1e-10, atol=1e-12), save=True)
+    result = jax.jit(run)(s.system, s.scenario)
+    S = np.asarray(result.trajectory.outputs.S)
+    assert S[0, 1] * S[-1, 1] < 0, "S2 does not cross zero: the case tests nothing"
+    err = float(np.abs(np.asarray(result.final_state.dq) - velocity(t_final, ref, True,
+                                                                    **kw)).max())
+    print(f"\nvelocity error at 5 ms across the S2 crossing, rtol 1e-10: {err:.1e} rad/s")
+    assert err <= 2e-8

@@ -8,6 +8,9 @@ vmapped and differentiated; modes are static) with:
 * ``command(m, state) -> Command``: the torque it asks for from the :class:`Measurement` at one
   instant, the rate of its own state, and the signals it reports (its surface ``S``, its
   disturbance estimate);
+* ``kinks(signals)``: values whose zero crossings are where the law is not smooth in time (a
+  ``sat`` corner, a fractional power at zero); error control ends its steps there (none by
+  default);
 * class attributes that the rest of the program asks instead of comparing names:
   ``uses_surface_chart`` (its torque has a part ``M0 v_s`` with ``v_s = -d/dt b(e)``, for the
   ``chart_potential`` ``b``; the rollout then integrates in the surface chart that cancels it
@@ -25,6 +28,7 @@ from __future__ import annotations
 from typing import ClassVar
 
 import jax
+import jax.numpy as jnp
 
 from .._pytree import pytree_dataclass
 from ..arm import ArmTerms
@@ -80,6 +84,12 @@ class Controller:
 
     def command(self, m: Measurement, state) -> Command:
         raise NotImplementedError
+
+    def kinks(self, signals):
+        """(k,) values, from the reported signals at one instant, whose zero crossings are
+        where the law is not smooth in time (error control lands its steps on them): none by
+        default."""
+        return jnp.zeros((0,), signals.q.dtype)
 
     def chart_potential(self, e):
         """``b(e)`` with ``v_s = -d/dt b(e)`` (only where ``uses_surface_chart``)."""

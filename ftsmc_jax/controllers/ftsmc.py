@@ -60,6 +60,11 @@ class FTSMC(Controller):
                        singular_torque=m.nominal.M @ v_singular, S=S,
                        disturbance_estimate=zero, state_rate=())
 
+    def kinks(self, signals):
+        """S and e: sig(S)^a2 of (9) and sig(e)^a1 of (8) are only Hoelder-continuous where
+        a component crosses zero."""
+        return jnp.concatenate([signals.S, signals.e])
+
     def chart_potential(self, e):
         """``k2 sig(e)^a1``: its time derivative is minus the singular part of (10)."""
         return self.gains.k2 * sig_pow(e, self.gains.alpha1)

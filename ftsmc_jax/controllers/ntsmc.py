@@ -34,6 +34,12 @@ class NTSMC(Controller):
         """``s = e + (1/beta) sig(e')^(p/q)``."""
         return e + sig_pow(de, self.p / self.q) / self.beta
 
+    def kinks(self, signals):
+        """The edges of the boundary layer, s = +-phi (corners of sat(s/phi)), and e' = 0, where
+        sig(e')^(2 - p/q) is only Hoelder-continuous."""
+        return jnp.concatenate([signals.S - self.boundary_layer,
+                                signals.S + self.boundary_layer, signals.de])
+
     def command(self, m: Measurement, state) -> Command:
         """``tau = M0 (q_d'' - beta (q/p) sig(e')^(2 - p/q) - K sat(s/phi)) + C0 q' + G0``."""
         s = self.surface(m.e, m.de)

@@ -36,6 +36,10 @@ class BoundaryLayerSMC(Controller):
         """``s = e' + c e``."""
         return de + self.c * e
 
+    def kinks(self, signals):
+        """The edges of the boundary layer, s = +-phi, where sat(s/phi) has a corner."""
+        return jnp.concatenate([signals.S - self.boundary_layer, signals.S + self.boundary_layer])
+
     def command(self, m: Measurement, state) -> Command:
         """``tau = M0 (q_d'' - c e' - K sat(s/phi)) + C0 q' + G0``: on the nominal plant
         ``s' = -K sat(s/phi)``, so ``s`` reaches the layer in at most ``|s(0)| / K``."""
