@@ -159,8 +159,9 @@ _PACE_GRACE = 10
 #: at S = 0) the pair's error estimate misses much of the error, by a factor that depends on
 #: where the kink falls among the stages (measured, case 15 of the accuracy cases at rtol
 #: 1e-11: one step straddling the S2 crossing made a velocity error of 3.3e-8 rad/s with an
-#: error norm <= 1, 100 times the tolerance); with the kink at a step's end the error follows
-#: the tolerance (BENCHMARKS.md, error control). A kink within the margin moves the error by
+#: error norm <= 1, 100 times the tolerance); with the kink at a step's end the estimate
+#: misses far less (7x smaller errors on the accuracy cases at the default; BENCHMARKS.md,
+#: error control). A kink within the margin moves the error by
 #: about margin^(1 + a) of a straddling step's (the margin is a choice, not tuned).
 _KINK_MARGIN = 0.05
 
