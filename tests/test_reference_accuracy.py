@@ -321,13 +321,12 @@ def test_a_step_across_a_reaching_instant_ends_at_it():
     Hoelder-continuous. At rtol 1e-10 the error-controlled loop lands a step on the crossing
     instead of accepting one across it, whose error estimate misses most of its error
     (measured: velocity error at 5 ms 1.9e-7 rad/s with a step across it, 7.1e-9 landed;
-    adaptive.py, _KINK_MARGIN). Against DOP853 at rtol 1e-13 on the reference loop's chart."""
+    adaptive.py, _KINK_MARGIN). Against DOP853 on the reference loop's chart (``integrate``,
+    METHODS["DOP853+chart"])."""
     import dataclasses
 
-    from scipy.integrate import solve_ivp
-
+    from accuracy_cases import integrate
     from ftsmc_jax.adaptive import Tolerances, kink_fraction, make_adaptive_simulator
-    from reference_loop import make_rhs, velocity
 
     np.testing.assert_allclose(kink_fraction(np.array([2.0, -1.0, 0.0]),
                                              np.array([-2.0, 3.0, 1.0])), 0.25)
@@ -336,17 +335,14 @@ def test_a_step_across_a_reaching_instant_ends_at_it():
     t_final = 0.005
     case = dataclasses.replace(next(c for c in all_cases() if c.name == "15-gains"),
                                t_final=t_final)
-    kw = case.reference_kwargs()
-    rhs, _ = make_rhs(**kw, chart=True)
-    ref = solve_ivp(rhs, (0.0, t_final), case.initial_vector(chart=True), method="DOP853",
-                    rtol=1e-13, atol=1e-15, first_step=1e-12).y[:, -1]
+    ref = integrate(case, "DOP853+chart")
+    assert ref["ok"] and ref["t"][-1] == t_final, ref
     s = build_setup(resolve_config(overrides=case.overrides()))
     run = make_adaptive_simulator(t_final, t_final, s.metric_config,
                                   Tolerances(rtol=1e-10, atol=1e-12), save=True)
     result = jax.jit(run)(s.system, s.scenario)
     S = np.asarray(result.trajectory.outputs.S)
     assert S[0, 1] * S[-1, 1] < 0, "S2 does not cross zero: the case tests nothing"
-    err = float(np.abs(np.asarray(result.final_state.dq) - velocity(t_final, ref, True,
-                                                                    **kw)).max())
+    err = float(np.abs(np.asarray(result.final_state.dq) - ref["dq"][-1]).max())
     print(f"\nvelocity error at 5 ms across the S2 crossing, rtol 1e-10: {err:.1e} rad/s")
     assert err <= 2e-8
