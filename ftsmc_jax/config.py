@@ -88,12 +88,17 @@ def resolve_config(path=None, overrides=(), base: dict | None = None,
 
 
 def _with_derived(cfg: dict) -> dict:
-    """``cfg`` with each ``DERIVED`` default computed from its section's other keys."""
+    """``cfg`` with each ``DERIVED`` default computed from its section's other keys, and so
+    is each callable value: a study's own default that depends on other keys (its ``base``
+    may give ``simulation.rtol`` as a function of the ``[simulation]`` table, for the
+    precision), taken in the schema's order as a derived default is."""
     out = {}
     for name, table in cfg.items():
         table = dict(table)
         for key in SECTIONS[name].keys:
-            if table[key.name] == DERIVED and key.derive is not None:
+            if callable(table[key.name]):
+                table[key.name] = table[key.name](table)
+            elif table[key.name] == DERIVED and key.derive is not None:
                 try:
                     table[key.name] = key.derive(table)
                 except (TypeError, ValueError):

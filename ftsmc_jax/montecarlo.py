@@ -45,6 +45,7 @@ from .metrics import METRIC_NAMES
 from .lane_queue import per_lane, queue_runner, rerun_where
 from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
+from .schema import montecarlo_rtol
 from .stats import describe, wilson_interval
 
 DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
@@ -58,6 +59,8 @@ MAX_LANES = 1024
 # (``ftsmc_jax.lane_queue``): measured on 1024 scenarios x 0.25 s, against all 1024 lanes at
 # once, 256 lanes 1.73x, 128 1.95x, 64 2.09x, 32 1.91x, 16 1.56x faster.
 QUEUE_LANES = 64
+# The study's own defaults under the file and the overrides: its tolerance (per precision).
+MONTECARLO_BASE = {"simulation": {"rtol": montecarlo_rtol}}
 # What the size check assumes: a float in scenarios.csv as ``repr`` text and a comma (about
 # 25 bytes), and in memory or in a chunk file as 8 bytes.
 TEXT_BYTES_PER_VALUE = 25
@@ -113,7 +116,7 @@ class MonteCarloSpec(study.ConfiguredSpec):
         values = {"simulation.t_final": self.t_final}
         if self.torque_limit is not None:
             values["controller.torque_limit"] = self.torque_limit
-        return self.source.resolve(values=values)
+        return self.source.resolve(values=values, base=MONTECARLO_BASE)
 
     def distribution(self, cfg: dict) -> ScenarioDistribution:
         return ScenarioDistribution.from_config(

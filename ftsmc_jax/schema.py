@@ -46,10 +46,24 @@ FLOAT32_RTOL = 1e-6
 #: the default relative tolerance: float64 at the tolerance that meets 1e-5 rad on the
 #: accuracy cases (BENCHMARKS.md, error control); float32 at what it resolves
 DEFAULT_RTOL = {"float64": 1e-10, "float32": 1e-5}
+#: a Monte Carlo study's: the loosest decade at which every accuracy case and every sampled
+#: scenario stayed within 1e-5 rad with a margin of 30x (largest 3.2e-7 rad; 1e-7 reached
+#: 1.5e-5), at half the attempts of 1e-10 (BENCHMARKS.md, "The Monte Carlo tolerance")
+MONTECARLO_RTOL = {"float64": 1e-8, "float32": 1e-5}
+
+
+def _rtol_of(table, sim):
+    return table.get(sim.get("precision"), table["float64"])
 
 
 def _default_rtol(sim):
-    return DEFAULT_RTOL.get(sim.get("precision"), DEFAULT_RTOL["float64"])
+    return _rtol_of(DEFAULT_RTOL, sim)
+
+
+def montecarlo_rtol(sim):
+    """The Monte Carlo study's default ``simulation.rtol`` (a study default that depends on
+    the precision: ``config.resolve_config`` calls it with the ``[simulation]`` table)."""
+    return _rtol_of(MONTECARLO_RTOL, sim)
 
 
 def _default_atol(sim):
@@ -160,7 +174,7 @@ SIMULATION = Section("simulation", (
         "4(3), L-stable, for stiff (torque-limited) loops; rk4: the graded fixed grid (no "
         "error estimate; the default of `fixed-time` and `tune`, docs/model.md §6)"),
     Key("rtol", DERIVED, rule=POSITIVE, derive=_default_rtol,
-        derived_text="1e-10; float32: 1e-5",
+        derived_text="1e-10, `montecarlo` 1e-8; float32: 1e-5",
         help="dopri5, rodas4: relative tolerance of the error norm (docs/model.md §6)"),
     Key("atol", DERIVED, rule=POSITIVE, derive=_default_atol,
         derived_text="rtol/100",

@@ -64,6 +64,29 @@ def test_typed_values_apply_last_and_are_checked():
         resolve_config(values={"controller.torque_limit": -1.0})
 
 
+
+def test_a_study_default_is_derived_under_the_file_and_the_overrides(tmp_path):
+    """A Monte Carlo study's tolerance is its own per precision, atol follows it, and a
+    file's or an override's rtol wins over it; a single run keeps the general default."""
+    from ftsmc_jax.montecarlo import MonteCarloSpec
+    from ftsmc_jax.schema import DEFAULT_RTOL, MONTECARLO_RTOL
+
+    def study(**kw):
+        return MonteCarloSpec(n=1, **kw).resolve()["simulation"]
+
+    assert MONTECARLO_RTOL["float64"] != DEFAULT_RTOL["float64"]
+    assert resolve_config()["simulation"]["rtol"] == DEFAULT_RTOL["float64"]
+    sim = study()
+    assert (sim["rtol"], sim["atol"]) == (MONTECARLO_RTOL["float64"],
+                                          MONTECARLO_RTOL["float64"] / 100)
+    assert study(overrides=("simulation.precision='float32'",))["rtol"] == \
+        MONTECARLO_RTOL["float32"]
+    sim = study(overrides=("simulation.rtol=1e-11",))
+    assert (sim["rtol"], sim["atol"]) == (1e-11, 1e-13)
+    path = tmp_path / "tolerance.toml"
+    path.write_text("[simulation]\nrtol = 1e-9\n")
+    assert study(config=str(path))["rtol"] == 1e-9
+
 def test_a_trajectory_that_cannot_fit_in_memory_is_refused_before_any_work():
     # 1e9 s sampled every 1 ms: 1e12 samples of 9 signals x 2 joints, far beyond any memory
     with pytest.raises(ConfigError) as info:
