@@ -276,19 +276,32 @@ class StudyRunner:
             rerun = (queue_runner(adaptive_pieces(fallback), self.queue_lanes) if fallback
                      else None)
 
+            def draw(system, indices):
+                return jax.vmap(lambda i: draw_scenario(dist, system, seed, i))(indices)
+
+            @jax.jit
             def streamed(system, indices):
-                scenarios, draws = jax.vmap(
-                    lambda i: draw_scenario(dist, system, seed, i))(indices)
-                metrics, steps = run(system, scenarios)
-                if rerun is not None:
-                    # the ones the explicit pair stalled on, again with the stiff pair
-                    stalled = steps.stalled
-                    metrics, steps = rerun_where(rerun, system, scenarios, stalled,
-                                                 (metrics, steps))
-                    steps = steps.replace(stiff_rerun=stalled)
+                scenarios, draws = draw(system, indices)
+                return draws, run(system, scenarios)
+
+            @jax.jit
+            def recomputed(system, indices, metrics, steps):
+                # the ones the explicit pair stalled on, again with the stiff pair
+                stalled = steps.stalled
+                metrics, steps = rerun_where(rerun, system, draw(system, indices)[0], stalled,
+                                             (metrics, steps))
+                return metrics, steps.replace(stiff_rerun=stalled)
+
+            def evaluate_slice(system, indices):
+                # Two programs, the second compiled only when a scenario stalls: the stiff
+                # pair's (its forward-mode Jacobian and LU) took ~10 s of a small study's
+                # ~40 s when it was compiled into every slice's program.
+                draws, (metrics, steps) = streamed(system, indices)
+                if rerun is not None and bool(jnp.any(steps.stalled)):
+                    metrics, steps = recomputed(system, indices, metrics, steps)
                 return draws, (metrics, steps)
 
-            return jax.jit(streamed)
+            return evaluate_slice
         sim = simulator(setup, save=save)
 
         def one(system, index):
