@@ -48,7 +48,7 @@ FLOAT32_RTOL = 1e-6
 DEFAULT_RTOL = {"float64": 1e-10, "float32": 1e-5}
 #: a Monte Carlo study's: the loosest decade at which every accuracy case and every sampled
 #: scenario stayed within 1e-5 rad with a margin of 30x (largest 3.2e-7 rad; 1e-7 reached
-#: 1.5e-5), at half the attempts of 1e-10 (BENCHMARKS.md, "The Monte Carlo tolerance")
+#: 1.5e-5), at 0.44 of the attempts of 1e-10 (BENCHMARKS.md, "The Monte Carlo tolerance")
 MONTECARLO_RTOL = {"float64": 1e-8, "float32": 1e-5}
 
 

@@ -64,7 +64,6 @@ def test_typed_values_apply_last_and_are_checked():
         resolve_config(values={"controller.torque_limit": -1.0})
 
 
-
 def test_a_study_default_is_derived_under_the_file_and_the_overrides(tmp_path):
     """A Monte Carlo study's tolerance is its own per precision, atol follows it, and a
     file's or an override's rtol wins over it; a single run keeps the general default."""
@@ -86,6 +85,7 @@ def test_a_study_default_is_derived_under_the_file_and_the_overrides(tmp_path):
     path = tmp_path / "tolerance.toml"
     path.write_text("[simulation]\nrtol = 1e-9\n")
     assert study(config=str(path))["rtol"] == 1e-9
+
 
 def test_a_trajectory_that_cannot_fit_in_memory_is_refused_before_any_work():
     # 1e9 s sampled every 1 ms: 1e12 samples of 9 signals x 2 joints, far beyond any memory
