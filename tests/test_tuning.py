@@ -216,15 +216,17 @@ FIRST_MANIFEST_KEYS = {
     "val_every", "variation_weight"}
 
 
-def test_manifest_keeps_the_keys_runs_were_resumed_with():
-    """A run written by the first version (its manifest: the parsed arguments less --out and
-    --resume, with the resolved configuration in place of --config) must still resume: the
-    spec's manifest holds the same keys, and the values the command line parsed, whether the
-    spec comes from the command line or from Python."""
+def test_manifest_keeps_the_keys_runs_were_resumed_with(tmp_path, capsys):
+    """The manifest holds the first version's keys (the parsed arguments less --out and
+    --resume, with the resolved configuration in place of --config), with the values the
+    command line parsed whether the spec comes from the command line or from Python, and the
+    name of the gains' map: a run whose manifest lacks it (written with the first version's
+    map, under which its checkpoint means other gains) is refused, naming it, untouched."""
     import dataclasses
 
     from ftsmc_experiments.cli import build_parser
-    from ftsmc_tuning.study import manifest, resolved_config
+    from ftsmc_tuning.parametrize import PARAMETRIZATION
+    from ftsmc_tuning.study import MANIFEST, manifest, resolved_config
 
     first_options = TUNE[:TUNE.index("--baselines")]     # the options the first version had
     args = build_parser().parse_args([*first_options, "--out", "unused", "--set",
@@ -233,13 +235,26 @@ def test_manifest_keeps_the_keys_runs_were_resumed_with():
                                baselines=TuneSpec().baselines, verify=TuneSpec().verify)
     cfg = resolved_config(spec)
     got = manifest(spec, cfg)
-    assert set(got) == FIRST_MANIFEST_KEYS
+    assert set(got) == FIRST_MANIFEST_KEYS | {"parametrization"}
     # options added later are in the manifest where they differ from their defaults
-    assert set(manifest(TUNE_RUN, cfg)) == FIRST_MANIFEST_KEYS | {"baselines", "verify"}
+    assert set(manifest(TUNE_RUN, cfg)) == FIRST_MANIFEST_KEYS | {"baselines", "verify",
+                                                                  "parametrization"}
     parsed = json.loads(json.dumps({k: getattr(args, k) for k in FIRST_MANIFEST_KEYS - {"config"}},
                                    default=list))
-    assert got == {**parsed, "config": cfg}
+    assert got == {**parsed, "parametrization": PARAMETRIZATION, "config": cfg}
     assert cfg["controller"]["k1"] == [40.0, 20.0] and cfg["simulation"]["t_final"] == 0.03
+
+    old_run = tmp_path / "first-map"
+    old_run.mkdir()
+    first = {k: v for k, v in manifest(TUNE_RUN, resolved_config(TUNE_RUN)).items()
+             if k != "parametrization"}
+    (old_run / MANIFEST).write_text(json.dumps(first))
+    (old_run / "checkpoint.npz").write_bytes(b"first version")
+    assert main([*TUNE, "--out", str(old_run), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'parametrization'" in err[0]
+    assert sorted(p.name for p in old_run.iterdir()) == ["checkpoint.npz", MANIFEST]
+    assert json.loads((old_run / MANIFEST).read_text()) == first
 
 
 @pytest.mark.slow

@@ -39,7 +39,7 @@ RAW_NAMES = K_NAMES + EXPONENTS
 
 #: CMA-ES population: one compiled call scores a whole generation on one training batch
 CMA_POPULATION = 8
-#: initial step size in the unconstrained parameters (softplus / logit units: ~ a factor
+#: initial step size in the unconstrained parameters (log / logit units: ~ a factor
 #: e^0.5 on each gain at the start)
 CMA_SIGMA0 = 0.5
 #: a cost that is not finite (a diverged candidate) is told to CMA-ES as this

@@ -2,10 +2,20 @@
 fixed-time conditions (k > 0, 0 < alpha < 1, beta > 1) and, optionally, a settling-time
 budget, at every iterate.
 
-* ``k = K_FLOOR + k0 softplus(u)``: positive, and scaled by the starting gains ``k0`` so that
-  one optimiser step changes every gain by a similar fraction;
+* ``k = K_FLOOR + k0 exp(u)``: positive, and scaled by the starting gains ``k0``;
 * ``alpha = m + (1 - 2 m) sigmoid(u)``: inside ``(m, 1 - m)``, margin ``m = ALPHA_MARGIN``;
-* ``beta = 1 + BETA_FLOOR + (beta0 - 1) softplus(u)``: above 1 by at least the floor.
+* ``beta = 1 + BETA_FLOOR + (beta0 - 1) exp(u)``: above 1 by at least the floor.
+
+Logarithmic in k and ``beta - 1`` so that a step of the same size in ``u`` changes a gain by the
+same *factor*, up or down, wherever it is: the answers CMA-ES finds lie up to a factor 10-60
+from the start in some gains (without the torque limit k x10-25 and ``beta - 1`` / 20), which
+Adam's steps of ~``lr`` in ``u`` reach in ``log(factor) / lr`` steps. The first version's
+``k0 softplus(u)`` is additive above the start (k grows by at most ~``k0 lr`` a step). Measured
+at equal wall time against CMA-ES (BENCHMARKS.md, tuning; the held-out cost as a multiple of
+CMA-ES's, seeds 0, 1, 2): with the torque limit 1.085x on each seed before, 1.032x, 0.980x,
+1.105x with this map; without the limit, with an effort weight, 2.08x (seed 0) before,
+1.35x, 1.89x, 1.42x with it. ``PARAMETRIZATION`` names the map in a run's manifest, so that
+a run written with another is not resumed with this one.
 
 The random-search baseline draws its candidates with ``perturbed_gains`` under the same
 margins (its own map around the start, kept as it was so that its results do not change).
@@ -27,6 +37,8 @@ from ftsmc_jax.bounds import (exact_reaching_time, exact_sliding_time, paper_rea
 from ftsmc_jax.surface import Gains
 
 K_FLOOR = 1e-3
+#: the map's name, kept in a tuning run's manifest (tuning/study.py)
+PARAMETRIZATION = "log-k"
 ALPHA_MARGIN = 0.02
 BETA_FLOOR = 0.02
 K_NAMES = ("k1", "k2", "k3", "k4", "k5")
@@ -46,10 +58,6 @@ class RawGains:
     beta1: jax.Array
     alpha2: jax.Array
     beta2: jax.Array
-
-
-def _inv_softplus(y):
-    return y + jnp.log(-jnp.expm1(-y))
 
 
 def _logit(p):
@@ -73,23 +81,23 @@ class Parametrization:
         self.g0 = g0
 
     def gains(self, u: RawGains) -> Gains:
-        g0, sp = self.g0, jax.nn.softplus
-        ks = {k: K_FLOOR + getattr(g0, k) * sp(getattr(u, k)) for k in K_NAMES}
+        g0 = self.g0
+        ks = {k: K_FLOOR + getattr(g0, k) * jnp.exp(getattr(u, k)) for k in K_NAMES}
         return Gains(**ks,
                      alpha1=_alpha_in_margins(u.alpha1),
                      alpha2=_alpha_in_margins(u.alpha2),
-                     beta1=1 + BETA_FLOOR + (g0.beta1 - 1) * sp(u.beta1),
-                     beta2=1 + BETA_FLOOR + (g0.beta2 - 1) * sp(u.beta2))
+                     beta1=1 + BETA_FLOOR + (g0.beta1 - 1) * jnp.exp(u.beta1),
+                     beta2=1 + BETA_FLOOR + (g0.beta2 - 1) * jnp.exp(u.beta2))
 
     def raw(self, g: Gains) -> RawGains:
         """The inverse: the parameters of gains ``g`` (which must be feasible)."""
         g0 = self.g0
-        ks = {k: _inv_softplus((getattr(g, k) - K_FLOOR) / getattr(g0, k)) for k in K_NAMES}
+        ks = {k: jnp.log((getattr(g, k) - K_FLOOR) / getattr(g0, k)) for k in K_NAMES}
         return RawGains(**ks,
                         alpha1=_logit(_alpha_margin_fraction(g.alpha1)),
                         alpha2=_logit(_alpha_margin_fraction(g.alpha2)),
-                        beta1=_inv_softplus((g.beta1 - 1 - BETA_FLOOR) / (g0.beta1 - 1)),
-                        beta2=_inv_softplus((g.beta2 - 1 - BETA_FLOOR) / (g0.beta2 - 1)))
+                        beta1=jnp.log((g.beta1 - 1 - BETA_FLOOR) / (g0.beta1 - 1)),
+                        beta2=jnp.log((g.beta2 - 1 - BETA_FLOOR) / (g0.beta2 - 1)))
 
 
 def perturbed_gains(g0: Gains, eps: RawGains) -> Gains:
@@ -97,8 +105,8 @@ def perturbed_gains(g0: Gains, eps: RawGains) -> Gains:
     ``g0``: k and ``beta - 1`` scaled by ``exp(eps)`` (beta kept ``BETA_FLOOR`` above 1),
     alpha moved by ``eps`` in the logit of its place inside the margins.
 
-    Not ``Parametrization.gains`` at shifted parameters: the log-normal scaling of k is a
-    different map from ``K_FLOOR + k0 softplus(u)``, and the logit here is written
+    Not ``Parametrization.gains`` at shifted parameters: k here is ``k0 exp(eps)`` without the
+    floor, ``beta - 1`` is floored by a maximum, not shifted, and the logit here is written
     ``log(p / (1 - p))``, which differs from ``_logit`` in the last bit for alpha = 0.8; both
     are kept so that the baseline's candidates stay what they were."""
     new = {k: getattr(g0, k) * jnp.exp(getattr(eps, k)) for k in K_NAMES}

@@ -41,7 +41,7 @@ from . import blackbox
 from .blackbox import SearchResult, Snapshot
 from .floor import cost_floor
 from .objective import CostWeights, scenario_batch
-from .parametrize import EXPONENTS, K_NAMES, gain_columns, gains_from_columns
+from .parametrize import EXPONENTS, K_NAMES, PARAMETRIZATION, gain_columns, gains_from_columns
 from .risk import parse_risk
 from .tuner import TEST_SEED_OFFSET, Tuner, TunerOptions
 from .verify import report_table, verify
@@ -146,12 +146,16 @@ def resolved_config(spec: TuneSpec) -> dict:
 def manifest(spec: TuneSpec, cfg: dict) -> dict:
     """What a resumed run must share with the run in its folder. The keys are those of the
     first version (the parsed arguments with the command's name, the resolved configuration
-    in place of its path), so that runs written by it still resume. The configuration comes
+    in place of its path) and the name of the gains' map (tuning/parametrize.py): a run
+    written with the first version's map is refused, naming ``parametrization``, since its
+    checkpointed parameters mean other gains under this one. The configuration comes
     last: a resume that changed ``--t-final`` is refused naming ``t_final``, not the
     configuration it also changed."""
     plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")
              and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k]))}
-    return study.as_plain({**plain, "command": "tune", "config": cfg})
+    # the gains' map: a checkpoint's parameters mean other gains under another
+    return study.as_plain({**plain, "command": "tune", "parametrization": PARAMETRIZATION,
+                           "config": cfg})
 
 
 def build_tuner(spec: TuneSpec, cfg: dict):
