@@ -153,7 +153,6 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
     configuration it also changed."""
     plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")
              and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k]))}
-    # the gains' map: a checkpoint's parameters mean other gains under another
     return study.as_plain({**plain, "command": "tune", "parametrization": PARAMETRIZATION,
                            "config": cfg})
 
