@@ -282,13 +282,15 @@ class StudyRunner:
             @jax.jit
             def streamed(system, indices):
                 scenarios, draws = draw(system, indices)
-                return draws, run(system, scenarios)
+                return scenarios, draws, run(system, scenarios)
 
             @jax.jit
-            def recomputed(system, indices, metrics, steps):
-                # the ones the explicit pair stalled on, again with the stiff pair
+            def recomputed(system, scenarios, metrics, steps):
+                # the ones the explicit pair stalled on, again with the stiff pair, from the
+                # very scenarios the first program drew (not drawn again in another program,
+                # whose last bits could differ)
                 stalled = steps.stalled
-                metrics, steps = rerun_where(rerun, system, draw(system, indices)[0], stalled,
+                metrics, steps = rerun_where(rerun, system, scenarios, stalled,
                                              (metrics, steps))
                 return metrics, steps.replace(stiff_rerun=stalled)
 
@@ -296,9 +298,9 @@ class StudyRunner:
                 # Two programs, the second compiled only when a scenario stalls: the stiff
                 # pair's (its forward-mode Jacobian and LU) took ~10 s of a small study's
                 # ~40 s when it was compiled into every slice's program.
-                draws, (metrics, steps) = streamed(system, indices)
+                scenarios, draws, (metrics, steps) = streamed(system, indices)
                 if rerun is not None and bool(jnp.any(steps.stalled)):
-                    metrics, steps = recomputed(system, indices, metrics, steps)
+                    metrics, steps = recomputed(system, scenarios, metrics, steps)
                 return draws, (metrics, steps)
 
             return evaluate_slice

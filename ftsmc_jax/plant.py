@@ -36,7 +36,10 @@ def composite_disturbance(nominal: ArmTerms, errors: PlantErrors, dq, ddq, force
 
 
 def solve_small(M, b):
-    """Solve ``M x = b`` for a symmetric positive definite M; closed form for 2 x 2."""
+    """Solve ``M x = b`` for a symmetric positive definite M, ``b`` a vector or a matrix (one
+    column per right-hand side); closed form for 2 x 2. Under ``vmap`` a generic
+    ``jnp.linalg.solve`` of a 2 x 2 is a batched LU factorisation, one small matrix at a time:
+    in the torque-limited surface chart it made the whole loop ~3x slower."""
     if M.shape == (2, 2):
         det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
         return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1],

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from .arm import arm_terms
 from .closed_loop import LoopState, Scenario, System, closed_loop_parts, closed_loop_rhs
+from .plant import solve_small
 from .reference import reference
 
 
@@ -46,7 +47,7 @@ def _nominal_mass(system: System, q):
 
 def _chart_matrix(M0, chart):
     """``Gamma(q) = M0(q)^-1 diag(chart) M0(q)`` (chart: gamma-scaled unclipped mask)."""
-    return jnp.linalg.solve(M0, chart[:, None] * M0)
+    return solve_small(M0, chart[:, None] * M0)
 
 
 def _base(system: System, t, q):
@@ -80,7 +81,7 @@ def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
                         (x.dq,))
     gamma = 1 / (1 + scenario.errors.mass)
     changed = gamma * parts.unclipped - chart     # 0 unless a joint's clipping changed
-    residual = jnp.linalg.solve(M0, jnp.where(changed != 0, changed * parts.singular_command,
+    residual = solve_small(M0, jnp.where(changed != 0, changed * parts.singular_command,
                                               0.0))
     dp = parts.regular + dGamma @ base + residual
     return dx.replace(dq=dp), out
