@@ -81,8 +81,7 @@ def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
                         (x.dq,))
     gamma = 1 / (1 + scenario.errors.mass)
     changed = gamma * parts.unclipped - chart     # 0 unless a joint's clipping changed
-    residual = solve_small(M0, jnp.where(changed != 0, changed * parts.singular_command,
-                                              0.0))
+    residual = solve_small(M0, jnp.where(changed != 0, changed * parts.singular_command, 0.0))
     dp = parts.regular + dGamma @ base + residual
     return dx.replace(dq=dp), out
 

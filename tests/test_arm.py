@@ -8,7 +8,7 @@ import pytest
 from conftest import SEED
 from ftsmc_jax import Arm, chain_terms, paper_arm, rk4_step, total_energy, two_link_terms
 from ftsmc_jax.arm import chain_mass_matrix
-from ftsmc_jax.plant import PlantErrors, true_acceleration
+from ftsmc_jax.plant import PlantErrors, solve_small, true_acceleration
 
 
 def three_link():
@@ -50,6 +50,19 @@ def test_inertia_symmetric_positive_definite(autodiff, arm_factory, n):
         M = np.asarray(autodiff(arm, q, dq).M)
         np.testing.assert_allclose(M, M.T, atol=1e-14)
         assert np.linalg.eigvalsh(M).min() > 0
+
+
+def test_closed_form_solve_equals_lu_for_vectors_and_matrices(closed_form):
+    """``solve_small`` (the closed form the plant, the network and the torque-limited surface
+    chart use for 2 x 2) against NumPy's LU, with one right-hand side and with a matrix of
+    them, on the paper arm's inertia at random configurations."""
+    rng = np.random.default_rng(SEED)
+    for q, dq in random_states(2):
+        M = closed_form(paper_arm(), q, dq).M
+        for shape in ((2,), (2, 2)):
+            b = jnp.asarray(rng.normal(size=shape))
+            np.testing.assert_allclose(solve_small(M, b), np.linalg.solve(M, b), rtol=1e-12,
+                                       atol=1e-12 * float(jnp.abs(b).max()))
 
 
 @pytest.mark.parametrize("arm_factory,n", [(paper_arm, 2), (three_link, 3)])
