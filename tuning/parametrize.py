@@ -10,12 +10,10 @@ Logarithmic in k and ``beta - 1`` so that a step of the same size in ``u`` chang
 same *factor*, up or down, wherever it is: the answers CMA-ES finds lie up to a factor 10-60
 from the start in some gains (without the torque limit k x10-25 and ``beta - 1`` / 20), which
 Adam's steps of ~``lr`` in ``u`` reach in ``log(factor) / lr`` steps. The first version's
-``k0 softplus(u)`` is additive above the start (k grows by at most ~``k0 lr`` a step). Measured
-at equal wall time against CMA-ES (BENCHMARKS.md, tuning; the held-out cost as a multiple of
-CMA-ES's, seeds 0, 1, 2): with the torque limit 1.085x on each seed before, 1.032x, 0.980x,
-1.105x with this map; without the limit, with an effort weight, 2.08x (seed 0) before,
-1.35x, 1.89x, 1.42x with it. ``PARAMETRIZATION`` names the map in a run's manifest, so that
-a run written with another is not resumed with this one.
+``k0 softplus(u)`` is additive above the start (k grows by at most ~``k0 lr`` a step); the
+two maps against CMA-ES at equal wall time are measured in BENCHMARKS.md ("Where the
+gradient's limits are"). ``PARAMETRIZATION`` names the map in a run's manifest, so that a run
+written with another is not resumed with this one.
 
 The random-search baseline draws its candidates with ``perturbed_gains`` under the same
 margins (its own map around the start, kept as it was so that its results do not change).
