@@ -17,6 +17,8 @@ import time
 
 from ftsmc_jax import study
 
+from .loop_hlo import loops, step_counts
+
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
 QUICK_BATCHES = (1, 64, 1024)
 PRECISIONS = ("float64", "float32")
@@ -89,7 +91,7 @@ def _timed(fn, args, repeats):
         start = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - start)
-    return statistics.median(times), compile_s, out
+    return statistics.median(times), compile_s, (out, compiled)
 
 
 def forward(precision, batch, steps, repeats):
@@ -99,10 +101,11 @@ def forward(precision, batch, steps, repeats):
 
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
     run = jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0))
-    wall, compile_s, _ = _timed(run, (setup.system, scenarios), repeats)
+    wall, compile_s, (_, compiled) = _timed(run, (setup.system, scenarios), repeats)
     n = setup.grid.n_steps
     return dict(name="forward", batch=batch, steps=n, precision=precision,
-                traj_steps_per_s=batch * n / wall, compile_s=compile_s, wall_s=wall)
+                traj_steps_per_s=batch * n / wall, compile_s=compile_s, wall_s=wall,
+                per_step=step_counts(compiled.as_text(), batch))
 
 
 def value_and_grad(precision, batch, steps, repeats, strategy):
@@ -127,11 +130,15 @@ def value_and_grad(precision, batch, steps, repeats, strategy):
             basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
             values, tangents = jax.vmap(lambda v: jax.jvp(cost, (theta,), (v,)))(basis)
             return values[0], tangents
-    wall, compile_s, _ = _timed(fn, (theta0,), repeats)
+    wall, compile_s, (_, compiled) = _timed(fn, (theta0,), repeats)
     n = setup.grid.n_steps
+    hlo = compiled.as_text()
+    # per step of each loop of the program (reverse mode: the forward one, then the backward)
+    per_step = [dict(step_counts(hlo, batch, body), iterations=trips)
+                for body, trips in loops(hlo)]
     return dict(name="value_and_grad", strategy=strategy, batch=batch, steps=n,
                 precision=precision, traj_steps_per_s=batch * n / wall, compile_s=compile_s,
-                wall_s=wall)
+                wall_s=wall, per_step_of_loops=per_step)
 
 
 def baselines(batch, steps, repeats, one_at_a_time=4):
@@ -159,12 +166,22 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     singles = [loop.run(setup.grid, q0[i:i + 1], dq0[i:i + 1])[0] for i in range(one_at_a_time)]
     single_wall = time.perf_counter() - start
     diff_single = float(max(np.abs(s[0] - q_ours[i]).max() for i, s in enumerate(singles)))
+    plain = NumpyLoop(cfg, chart=False)
+    times_plain = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        q_plain, _ = plain.run(setup.grid, q0, dq0)
+        times_plain.append(time.perf_counter() - start)
     return [dict(name="numpy_vectorised", batch=batch, steps=n, precision="float64",
                  traj_steps_per_s=batch * n / statistics.median(times), compile_s=0.0,
                  max_abs_diff_rad=diff),
             dict(name="python_one_at_a_time", batch=one_at_a_time, steps=n,
                  precision="float64", traj_steps_per_s=one_at_a_time * n / single_wall,
-                 compile_s=0.0, max_abs_diff_rad=diff_single)]
+                 compile_s=0.0, max_abs_diff_rad=diff_single),
+            # another integration (no chart): its difference is a figure, not a check
+            dict(name="numpy_vectorised_no_chart", batch=batch, steps=n, precision="float64",
+                 traj_steps_per_s=batch * n / statistics.median(times_plain), compile_s=0.0,
+                 diff_from_ours_rad=float(np.abs(q_plain - q_ours).max()))]
 
 
 def memory_probe(steps, batch):
@@ -206,8 +223,10 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
     for precision in precisions:
         for b in batches:
             r = forward(precision, b, steps, repeats)
+            c = r["per_step"]
             log(f"forward {precision:7s} batch {b:6d}: {r['traj_steps_per_s']:.3g} traj-steps/s "
-                f"(compile {r['compile_s']:.1f} s)")
+                f"(compile {r['compile_s']:.1f} s; per step {c['fusions']} fusions, "
+                f"{c['dots']} dots, {c['lane_trig']} per-lane libm sin/cos)")
             results.append(r)
     grads = []
     for strategy in ("reverse", "forward"):
@@ -219,17 +238,22 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
     base_batch = min(1024, max(batches))
     base = baselines(base_batch, min(steps, 100), repeats)
     for r in base:
+        diff = r.get("max_abs_diff_rad", r.get("diff_from_ours_rad"))
         log(f"{r['name']} batch {r['batch']}: {r['traj_steps_per_s']:.3g} traj-steps/s "
-            f"(max diff vs ours {r['max_abs_diff_rad']:.1e} rad)")
+            f"(max diff vs ours {diff:.1e} rad)")
     results += base
     from .ceiling import transcendental_ceiling
 
     ceiling_batch = 4096 if 4096 in batches else max(batches)
-    ceiling = transcendental_ceiling("float64", ceiling_batch, steps, repeats)
-    log(f"transcendental ceiling float64 batch {ceiling_batch}: "
-        f"{ceiling['traj_steps_per_s']:.3g} traj-steps/s (the loop's unavoidable exp/log/trig "
-        "alone, one fused pass)")
-    results.append(ceiling)
+    ceilings = {}
+    for functions in ("xla", "vectorised"):
+        ceiling = transcendental_ceiling("float64", ceiling_batch, steps, repeats, functions)
+        log(f"transcendental ceiling ({functions} functions) float64 batch {ceiling_batch}: "
+            f"{ceiling['traj_steps_per_s']:.3g} traj-steps/s (the loop's unavoidable "
+            "exp/log/trig alone, one fused pass)")
+        results.append(ceiling)
+        ceilings[functions] = ceiling
+    ceiling = ceilings["xla"]
     mem = memory(steps, min(1024, max(batches)))
     log(f"memory: {mem['rss_mib_1x']:.0f} MiB at 1x, {mem['rss_mib_4x']:.0f} MiB at 4x")
 
@@ -248,6 +272,7 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
     ratios = {
         "reference_batch": ref_batch,
         "forward_vs_numpy_vectorised": fwd / rate("numpy_vectorised"),
+        "forward_vs_numpy_no_chart": fwd / rate("numpy_vectorised_no_chart"),
         "forward_vs_python_one_at_a_time": fwd / rate("python_one_at_a_time"),
         "value_and_grad_time_per_step_vs_forward": fwd_grad_batch / best["traj_steps_per_s"],
         "default_gradient": best["strategy"],
@@ -255,6 +280,10 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
         # how close the loop runs to the fastest possible program (1.0 = at the ceiling)
         "forward_vs_transcendental_ceiling": (
             (rate("forward", ceiling_batch) or fwd) / ceiling["traj_steps_per_s"]),
+        # ... and of a program with the vectorised functions the loop itself uses
+        "forward_vs_vectorised_ceiling": (
+            (rate("forward", ceiling_batch) or fwd)
+            / ceilings["vectorised"]["traj_steps_per_s"]),
     }
     return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
             "results": results, "ratios": ratios, "memory": mem}

@@ -12,9 +12,12 @@ One RK4 step of the two-link ``ftsmc-rbf`` loop cannot avoid, per trajectory and
 
 That is 16 trig + 16 log + 40 exp per trajectory-step (the multisine force adds more; not
 counted). :func:`transcendental_ceiling` times exactly that work in one fused elementwise
-pass per step, scanned over steps like the real loop, and with *no* other arithmetic: no
-program that computes this loop in this precision can beat its rate on this machine with
-XLA's own transcendental functions. ``ftsmc bench`` reports it beside the loop's rate.
+pass per step, scanned over steps like the real loop, and with *no* other arithmetic, with
+either set of functions: XLA's own (``functions="xla"``; its sine and cosine are scalar libm
+calls), or the vectorised ones the loop itself uses (``"vectorised"``:
+``ftsmc_jax._fastmath``, sin and cos of an angle from one ``sincos``). No program that
+computes this loop in this precision with those functions can beat that rate on this
+machine. ``ftsmc bench`` reports both beside the loop's rate.
 """
 from __future__ import annotations
 
@@ -22,25 +25,38 @@ from __future__ import annotations
 MINIMAL_WORK = {"trig": 16, "log": 16, "exp": 40}
 
 
-def transcendental_step(x):
+FUNCTIONS = ("xla", "vectorised")
+
+
+def transcendental_step(x, functions="xla"):
     """One step's unavoidable transcendental work on lanes ``x`` (B,), batch innermost (the
-    best layout). Every result feeds the returned value, so nothing can be eliminated."""
+    best layout), with ``functions`` (one of ``FUNCTIONS``). Every result feeds the returned
+    value, so nothing can be eliminated."""
     import jax.numpy as jnp
+
+    from ftsmc_jax import _fastmath as fm
 
     acc = jnp.zeros_like(x)
     for k in range(MINIMAL_WORK["trig"] // 2):
-        acc = acc + jnp.sin(x + 0.1 * k) + jnp.cos(x - 0.1 * k)
+        if functions == "xla":
+            acc = acc + jnp.sin(x + 0.1 * k) + jnp.cos(x - 0.1 * k)
+        else:
+            s, c = fm.sincos(x + 0.1 * k)
+            acc = acc + s + c
+    log, exp = (jnp.log, jnp.exp) if functions == "xla" else (fm.log, fm.exp)
     for k in range(MINIMAL_WORK["log"]):
-        acc = acc + jnp.log(x + 0.01 * k)
+        acc = acc + log(x + 0.01 * k)
     for k in range(MINIMAL_WORK["exp"]):
-        acc = acc + jnp.exp(-x * (0.1 + 0.01 * k))
+        acc = acc + exp(-x * (0.1 + 0.01 * k))
     # a tiny increment keeps x in (0.1, 1.1), where every function is on its common path
     return x + 1e-12 * acc
 
 
-def transcendental_ceiling(precision: str, batch: int, steps: int, repeats: int) -> dict:
+def transcendental_ceiling(precision: str, batch: int, steps: int, repeats: int,
+                           functions: str = "xla") -> dict:
     """Median rate of ``steps`` scanned :func:`transcendental_step` passes over ``batch``
-    lanes, as a bench result (name ``transcendental_ceiling``)."""
+    lanes, as a bench result (name ``transcendental_ceiling``, or
+    ``vectorised_transcendental_ceiling`` with the project's own functions)."""
     import jax
     import jax.numpy as jnp
 
@@ -49,11 +65,12 @@ def transcendental_ceiling(precision: str, batch: int, steps: int, repeats: int)
     dtype = jnp.float64 if precision == "float64" else jnp.float32
 
     def run(x):
-        return jax.lax.scan(lambda c, _: (transcendental_step(c), None), x, None,
+        return jax.lax.scan(lambda c, _: (transcendental_step(c, functions), None), x, None,
                             length=steps)[0]
 
     x = jnp.linspace(0.1, 1.0, batch, dtype=dtype)
     wall, compile_s, _ = _timed(run, (x,), repeats)
-    return dict(name="transcendental_ceiling", batch=batch, steps=steps, precision=precision,
+    name = ("" if functions == "xla" else f"{functions}_") + "transcendental_ceiling"
+    return dict(name=name, batch=batch, steps=steps, precision=precision,
                 traj_steps_per_s=batch * steps / wall, compile_s=compile_s, wall_s=wall,
                 work_per_traj_step=dict(MINIMAL_WORK))

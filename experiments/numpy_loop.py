@@ -7,6 +7,10 @@ shape (batch, 2). Used two ways:
 * vectorised: the whole batch at once, a Python loop over time;
 * one at a time: batch 1, a Python loop over trajectories and time (what single-trajectory
   toolboxes do).
+
+``NumpyLoop(cfg, chart=False)`` is the same loop integrated in plain coordinates (no surface
+chart): the NumPy program a user writes first, against which ``ftsmc bench`` also reports
+the loop's speed (its trajectories differ from ours by the chart's accuracy gain).
 """
 from __future__ import annotations
 
@@ -14,7 +18,8 @@ import numpy as np
 
 
 class NumpyLoop:
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: dict, chart: bool = True):
+        self.chart = chart
         arm, c, rbf, plant = cfg["arm"], cfg["controller"], cfg["rbf"], cfg["plant"]
         self.m1, self.m2 = arm["masses"]
         self.l1, self.l2 = arm["lengths"]
@@ -101,8 +106,21 @@ class NumpyLoop:
         dp = ddq + self.chart_gamma * self.k["k2"] * self.a1 * self._abs_pow(e, self.a1 - 1) * de
         return dq, dp, dz, dW
 
+    def plain_rhs(self, t, q, dq, z, W):
+        ddq, dz, dW, _, _ = self.rhs(t, q, dq, z, W)
+        return dq, ddq, dz, dW
+
     def step(self, t, h, q, dq, z, W):
-        """One RK4 step in the surface chart (as ftsmc_jax.rollout does)."""
+        """One RK4 step in the surface chart (as ftsmc_jax.rollout does), or in plain
+        coordinates without it."""
+        if not self.chart:
+            y = (q, dq, z, W)
+            k1 = self.plain_rhs(t, *y)
+            k2 = self.plain_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k1)))
+            k3 = self.plain_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k2)))
+            k4 = self.plain_rhs(t + h, *(a + h * b for a, b in zip(y, k3)))
+            return tuple(a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+                         for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
         p = dq + self.chart_offset(t, q)
         y = (q, p, z, W)
         k1 = self.chart_rhs(t, *y)

@@ -41,6 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from ._fusion import materialize
+
 # pi/2 = sum of parts; all but the last have <= 23 (float64) / 8 (float32) significant bits,
 # so k * part is exact for k < 2**30 (2**16): Cody-Waite reduction. 5 (6) parts carry ~150
 # (~73) bits of pi/2, which the floats closest to multiples of pi/2 need: with one part fewer
@@ -226,7 +228,10 @@ def _sincos_p(x):
 @_sincos_p.defjvp
 def _sincos_jvp(primals, tangents):
     (x,), (t,) = primals, tangents
-    s, c = _sincos_p(x)  # the custom rules again: higher derivatives exact too
+    # the custom rules again: higher derivatives exact too; stored once when values are
+    # (``_fusion``), or the primal and each tangent would recompute the polynomial
+    sc = materialize(jnp.stack(_sincos_p(x)))
+    s, c = sc[0], sc[1]
     return (s, c), (c * t, -s * t)
 
 

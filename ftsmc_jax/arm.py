@@ -16,6 +16,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._fastmath import sincos
+from ._fusion import materialize, storing
 from ._pytree import pytree_dataclass
 
 
@@ -64,9 +66,20 @@ def two_link_terms(arm: Arm, q, dq) -> ArmTerms:
     lc1, lc2 = arm.com[0], arm.com[1]
     i1, i2 = arm.inertias[0], arm.inertias[1]
     g = arm.gravity
-    c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
-    c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
-    c12, s12 = jnp.cos(q[0] + q[1]), jnp.sin(q[0] + q[1])
+    if storing():
+        # The batched fixed-grid loop: the vectorised polynomial sincos (XLA's own sine is a
+        # scalar libm call per lane), both angles in one pass, q1 + q2 by angle addition,
+        # each value stored once (``_fusion``): M, C, G and J read them from several
+        # fusions, which would otherwise each recompute the polynomial (BENCHMARKS.md,
+        # optimisation log entry 21).
+        sc = materialize(jnp.stack(sincos(q)))
+        s1, s2, c1, c2 = sc[0, 0], sc[0, 1], sc[1, 0], sc[1, 1]
+        s12 = materialize(s1 * c2 + c1 * s2)
+        c12 = materialize(c1 * c2 - s1 * s2)
+    else:
+        c1, s1 = jnp.cos(q[0]), jnp.sin(q[0])
+        c2, s2 = jnp.cos(q[1]), jnp.sin(q[1])
+        c12, s12 = jnp.cos(q[0] + q[1]), jnp.sin(q[0] + q[1])
 
     m11 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * c2) + i1 + i2
     m12 = m2 * (lc2**2 + l1 * lc2 * c2) + i2
@@ -81,7 +94,7 @@ def two_link_terms(arm: Arm, q, dq) -> ArmTerms:
 
     J = jnp.stack([jnp.stack([-l1 * s1 - l2 * s12, -l2 * s12]),
                    jnp.stack([l1 * c1 + l2 * c12, l2 * c12])])
-    return ArmTerms(M=M, C=C, G=G, J=J)
+    return ArmTerms(M=materialize(M), C=materialize(C), G=materialize(G), J=materialize(J))
 
 
 # --------------------------------------------------------------------------- autodiff chain

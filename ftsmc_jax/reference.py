@@ -14,6 +14,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ._fusion import materialize
 from ._pytree import pytree_dataclass
 
 
@@ -45,4 +46,7 @@ def reference(ref: Reference, t):
     qd = ref.offset + ref.amplitude * s + stepped
     dqd = ref.amplitude * ref.frequency * c
     ddqd = -ref.amplitude * ref.frequency**2 * s
-    return qd, dqd, ddqd
+    # Stored once (``_fusion``): on a shared time grid these are one value per step for the
+    # whole batch, and without this XLA recomputes the sines for every lane that reads them.
+    out = materialize(jnp.stack([qd, dqd, ddqd]))
+    return out[0], out[1], out[2]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._fusion import shared_values_stored
 from ._pytree import pytree_dataclass, tree_select, tree_stack
 from .closed_loop import LoopState, Outputs, Scenario, System, closed_loop_rhs, initial_state
 from .grid import TimeGrid
@@ -59,6 +60,11 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
     stride = grid.save_stride
 
     def run(system: System, scenario: Scenario) -> Rollout:
+        # a batch on one grid: values shared across kernels are stored once (``_fusion``)
+        with shared_values_stored():
+            return _run(system, scenario)
+
+    def _run(system: System, scenario: Scenario) -> Rollout:
         dtype = scenario.q0.dtype
 
         def fun(t, x):

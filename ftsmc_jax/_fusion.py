@@ -1,0 +1,60 @@
+"""Keep XLA from recomputing a shared value in every consumer, where that pays.
+
+XLA's CPU fusion pass copies a "cheap" producer into each consumer fusion instead of storing
+it once (``CpuInstructionFusion``): sines, cosines, multiplies and adds all count as cheap,
+so a value read by k fusions is computed k times, with its whole chain of producers. Worse,
+a value of a smaller shape that a fusion broadcasts (the reference at the batch's shared
+time, read by every lane) is recomputed for every element of that fusion's output. A
+division counts as expensive, so fusion does not copy it: :func:`materialize` divides by a
+one that XLA cannot prove to be one (``1 + 0 x``: for floats ``0 x`` is not folded, it is
+NaN at x = +-inf), so the value is computed once, stored, and read by each consumer. The
+value is exactly ``x`` (a division by 1.0 is exact).
+
+Storing costs a kernel launch per value. That pays in the batched fixed-grid loop (1.2-1.6x
+at 64-4096 lanes, BENCHMARKS.md) but not for the few lanes of an error-controlled run
+(~5-15 % slower for one trajectory), so it is switched on only while a caller traces under
+:func:`shared_values_stored` (the fixed-grid rollout does); elsewhere :func:`materialize`
+is the identity. The switch is read when a function is traced, changes how XLA schedules
+the work and never a value.
+"""
+from __future__ import annotations
+
+import contextlib
+import contextvars
+
+import jax
+
+_STORED = contextvars.ContextVar("ftsmc_shared_values_stored", default=False)
+
+
+@contextlib.contextmanager
+def shared_values_stored(on: bool = True):
+    """Within this context (at trace time), :func:`materialize` stores its values."""
+    token = _STORED.set(on)
+    try:
+        yield
+    finally:
+        _STORED.reset(token)
+
+
+def storing() -> bool:
+    """Whether values are being stored (callers that pick an implementation by it)."""
+    return _STORED.get()
+
+
+def materialize(x):
+    """``x`` itself, computed once for all of its consumers when :func:`storing` (then
+    +-inf becomes NaN); otherwise ``x`` untouched."""
+    return _stored(x) if _STORED.get() else x
+
+
+@jax.custom_jvp
+def _stored(x):
+    return x / (1 + 0 * x)
+
+
+@_stored.defjvp
+def _stored_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    # linear in dx (divided by a primal), so that reverse mode can transpose it
+    return _stored(x), dx / (1 + 0 * x)

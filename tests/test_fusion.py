@@ -1,0 +1,65 @@
+"""``ftsmc_jax._fusion.materialize``: the value and its derivatives are those of the identity,
+and in the compiled program a materialized value is computed once for all its consumers
+while values are being stored (and left alone otherwise)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ftsmc_jax import _fastmath as fm
+from ftsmc_jax._fusion import materialize, shared_values_stored
+
+TWO_OVER_PI = "constant(0.63661977236758138)"    # the polynomial sincos's range reduction
+
+
+def stored(fn):
+    """``fn`` traced with values stored."""
+    def wrapped(*args):
+        with shared_values_stored():
+            return fn(*args)
+    return wrapped
+
+
+def test_value_is_bit_identical_and_derivatives_are_the_identity():
+    materialize_ = stored(materialize)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=64) * 10.0 ** np.arange(-8, 8, 0.25))
+    np.testing.assert_array_equal(np.asarray(jax.jit(materialize_)(x)), np.asarray(x))
+    w = jnp.linspace(-1.0, 2.0, 64)
+    np.testing.assert_array_equal(np.asarray(jax.grad(lambda v: jnp.sum(w * materialize_(v)))(x)),
+                                  np.asarray(w))
+    _, tangent = jax.jvp(materialize_, (x,), (w,))
+    np.testing.assert_array_equal(np.asarray(tangent), np.asarray(w))
+    # second order, through a nonlinear consumer
+    d2 = jax.grad(jax.grad(lambda v: materialize_(v) ** 3))(1.5)
+    assert float(d2) == 9.0
+    assert np.isnan(float(materialize_(jnp.inf)))   # the documented exception
+
+
+def _sincos_passes(f, x):
+    hlo = jax.jit(f).lower(x).compile().as_text()
+    return hlo.count(TWO_OVER_PI)
+
+
+def test_a_materialized_value_is_computed_once_for_all_consumers():
+    # Three consumers that XLA cannot merge into one kernel (each reduces over another
+    # axis); without materialize each fusion recomputes the whole polynomial.
+    def consumers(s):
+        return jnp.sum(s, axis=0), jnp.sum(s * s, axis=1), jnp.max(s)
+
+    x = jnp.linspace(-3.0, 3.0, 4 * 8, dtype=jnp.float64).reshape(4, 8)
+    plain = _sincos_passes(lambda v: consumers(fm.sincos(v)[0]), x)
+    once = _sincos_passes(stored(lambda v: consumers(materialize(fm.sincos(v)[0]))), x)
+    assert once == 1 < plain
+    # outside the context materialize is the identity: the same program as without it
+    assert _sincos_passes(lambda v: consumers(materialize(fm.sincos(v)[0])), x) == plain
+
+
+def test_the_arm_terms_agree_with_values_stored_or_not():
+    # stored: the polynomial sincos and angle addition; not: XLA's sin/cos of q1, q2, q1 + q2
+    from ftsmc_jax.arm import paper_arm, two_link_terms
+
+    rng = np.random.default_rng(1)
+    q, dq = (jnp.asarray(rng.uniform(-4, 4, (256, 2))) for _ in range(2))
+    run = jax.vmap(lambda a, b: two_link_terms(paper_arm(), a, b))
+    plain, fast = jax.jit(run)(q, dq), jax.jit(stored(run))(q, dq)
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fast)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=4e-15)
