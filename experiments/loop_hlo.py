@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import re
 
-_TWO_OVER_PI = "constant(0.63661977236758138)"
+# the polynomial's range reduction constant, as float64 or float32 prints it
+_TWO_OVER_PI = re.compile(r"constant\(0\.636619[78]\d*\)")
 
 
 def _computations(hlo: str) -> dict[str, list[str]]:
@@ -91,7 +92,7 @@ def step_counts(hlo: str, batch: int, body: str | None = None) -> dict[str, int]
         batched = _batched(m.group(1).lstrip("("), batch)
         counts["lane_trig" if batched else "shared_trig"] += trig
         if batched:
-            counts["sincos_passes"] += _TWO_OVER_PI in inner
+            counts["sincos_passes"] += bool(_TWO_OVER_PI.search(inner))
             counts["exp"] += len(re.findall(r" exponential\(", inner))
             counts["log"] += len(re.findall(r" log\(", inner))
         counts["dots"] += len(re.findall(r" dot\(", inner))
