@@ -155,32 +155,32 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     q_ours = np.asarray(ours(setup.system, scenarios).final_state.q)
     loop = NumpyLoop(cfg)
     one_at_a_time = min(one_at_a_time, batch)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        q_np, _ = loop.run(setup.grid, q0, dq0)
-        times.append(time.perf_counter() - start)
+    def timed_run(numpy_loop):
+        # median wall time of `repeats` runs, and the last run's final q
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            q_final, _ = numpy_loop.run(setup.grid, q0, dq0)
+            times.append(time.perf_counter() - start)
+        return statistics.median(times), q_final
+
+    wall_np, q_np = timed_run(loop)
     n = setup.grid.n_steps
     diff = float(np.abs(q_np - q_ours).max())
     start = time.perf_counter()
     singles = [loop.run(setup.grid, q0[i:i + 1], dq0[i:i + 1])[0] for i in range(one_at_a_time)]
     single_wall = time.perf_counter() - start
     diff_single = float(max(np.abs(s[0] - q_ours[i]).max() for i, s in enumerate(singles)))
-    plain = NumpyLoop(cfg, chart=False)
-    times_plain = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        q_plain, _ = plain.run(setup.grid, q0, dq0)
-        times_plain.append(time.perf_counter() - start)
+    wall_plain, q_plain = timed_run(NumpyLoop(cfg, chart=False))
     return [dict(name="numpy_vectorised", batch=batch, steps=n, precision="float64",
-                 traj_steps_per_s=batch * n / statistics.median(times), compile_s=0.0,
+                 traj_steps_per_s=batch * n / wall_np, compile_s=0.0,
                  max_abs_diff_rad=diff),
             dict(name="python_one_at_a_time", batch=one_at_a_time, steps=n,
                  precision="float64", traj_steps_per_s=one_at_a_time * n / single_wall,
                  compile_s=0.0, max_abs_diff_rad=diff_single),
             # another integration (no chart): its difference is a figure, not a check
             dict(name="numpy_vectorised_no_chart", batch=batch, steps=n, precision="float64",
-                 traj_steps_per_s=batch * n / statistics.median(times_plain), compile_s=0.0,
+                 traj_steps_per_s=batch * n / wall_plain, compile_s=0.0,
                  diff_from_ours_rad=float(np.abs(q_plain - q_ours).max()))]
 
 

@@ -110,25 +110,21 @@ class NumpyLoop:
         ddq, dz, dW, _, _ = self.rhs(t, q, dq, z, W)
         return dq, ddq, dz, dW
 
+    @staticmethod
+    def _rk4(rhs, t, h, y):
+        k1 = rhs(t, *y)
+        k2 = rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k1)))
+        k3 = rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k2)))
+        k4 = rhs(t + h, *(a + h * b for a, b in zip(y, k3)))
+        return tuple(a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
+                     for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+
     def step(self, t, h, q, dq, z, W):
         """One RK4 step in the surface chart (as ftsmc_jax.rollout does), or in plain
         coordinates without it."""
         if not self.chart:
-            y = (q, dq, z, W)
-            k1 = self.plain_rhs(t, *y)
-            k2 = self.plain_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k1)))
-            k3 = self.plain_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k2)))
-            k4 = self.plain_rhs(t + h, *(a + h * b for a, b in zip(y, k3)))
-            return tuple(a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                         for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
-        p = dq + self.chart_offset(t, q)
-        y = (q, p, z, W)
-        k1 = self.chart_rhs(t, *y)
-        k2 = self.chart_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k1)))
-        k3 = self.chart_rhs(t + h / 2, *(a + h / 2 * b for a, b in zip(y, k2)))
-        k4 = self.chart_rhs(t + h, *(a + h * b for a, b in zip(y, k3)))
-        q1, p1, z1, W1 = (a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4)
-                          for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4))
+            return self._rk4(self.plain_rhs, t, h, (q, dq, z, W))
+        q1, p1, z1, W1 = self._rk4(self.chart_rhs, t, h, (q, dq + self.chart_offset(t, q), z, W))
         return q1, p1 - self.chart_offset(t + h, q1), z1, W1
 
     def run(self, grid, q0, dq0):
