@@ -46,8 +46,11 @@ def test_reaching_time_equals_the_exact_integral_of_the_reaching_law():
     from ftsmc_experiments.fixed_time import FixedTimeSpec, fixed_time_study
 
     # rtol 1e-8: on the ideal plant the loop ends on the non-Lipschitz point e = S = 0, where
-    # the default 1e-10 takes ~3e5 steps per simulated second (docs/model.md §6)
-    spec = FixedTimeSpec(n=8, e0_max=3.0, t_final=1.0, controllers=("ftsmc",),
+    # the default 1e-10 takes ~3e5 steps per simulated second (docs/model.md §6). Horizon
+    # 0.25 s: the exact reaching bound of (9) at the paper's gains is 0.136 s, so every start
+    # reaches inside it (asserted: never_reached == 0), and the runs stop before e = S = 0,
+    # where the steps are smallest (1 s cost twice the time, the same errors)
+    spec = FixedTimeSpec(n=8, e0_max=3.0, t_final=0.25, controllers=("ftsmc",),
                          overrides=tuple(DOPRI5 + ["simulation.rtol=1e-8"]))
     result = fixed_time_study(spec, log=lambda s: None)
     run = result["runs"]["ftsmc/ideal"]

@@ -36,13 +36,16 @@ def summary(rollout):
 def test_batch_of_1024_equals_one_at_a_time(batch):
     setup, run, scenarios = batch
     assert len(scenarios) == 1024
-    batched = jax.jit(jax.vmap(run, in_axes=(None, 0)))(setup.system, stack_scenarios(scenarios))
-    single = jax.jit(run)
-    for i, scenario in enumerate(scenarios):
-        one = single(setup.system, scenario)
-        for a, b in zip(jax.tree_util.tree_leaves(summary(one)),
-                        jax.tree_util.tree_leaves(summary(batched))):
-            np.testing.assert_allclose(b[i], a, rtol=1e-12, atol=1e-15, err_msg=f"scenario {i}")
+    stacked = stack_scenarios(scenarios)
+    batched = jax.jit(jax.vmap(run, in_axes=(None, 0)))(setup.system, stacked)
+    # one at a time: the unbatched program, mapped sequentially over the scenarios inside one
+    # call (``lax.map`` traces ``run`` for a single scenario; 1024 separate calls cost ~30 s
+    # of dispatch and give the same test)
+    singles = jax.jit(lambda system, s: jax.lax.map(lambda one: run(system, one), s))(
+        setup.system, stacked)
+    for a, b in zip(jax.tree_util.tree_leaves(summary(singles)),
+                    jax.tree_util.tree_leaves(summary(batched))):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-15)
     # the force seeds matter: scenarios that differ only in their index differ
     assert not np.allclose(np.asarray(batched.final_state.q[0]), np.asarray(batched.final_state.q[1]))
 

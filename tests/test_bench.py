@@ -13,7 +13,6 @@ from ftsmc_experiments.numpy_loop import NumpyLoop
 from ftsmc_jax import make_simulator
 
 import jax
-import jax.numpy as jnp
 
 
 def test_numpy_baseline_matches_the_simulator():
@@ -27,13 +26,26 @@ def test_numpy_baseline_matches_the_simulator():
     assert np.abs(q_np - q0).max() > 1e-3
 
 
-@pytest.mark.slow
-def test_bench_json_contract():
+#: the bench's batch in these tests: 5 lanes, a size no other axis of the loop has, so that
+#: ``loop_hlo.step_counts`` can tell the per-lane work in the programs it compiled
+LANES = 5
+
+
+@pytest.fixture(scope="module")
+def bench_report():
+    """``ftsmc bench --json`` on a small problem; its programs are the ones whose optimised
+    HLO the counting tests below read (the counts are in the report)."""
     proc = subprocess.run([sys.executable, "-m", "ftsmc_experiments", "bench", "--json",
-                           "--batch", "2", "--steps", "5", "--repeats", "1", "--precision",
-                           "float64"], capture_output=True, text=True, timeout=900)
+                           "--batch", str(LANES), "--steps", "5", "--repeats", "1",
+                           "--precision", "float64"], capture_output=True, text=True,
+                          timeout=900)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    report = json.loads(proc.stdout)
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.slow
+def test_bench_json_contract(bench_report):
+    report = bench_report
     assert {"device", "jax_version", "results", "ratios"} <= set(report)
     names = {r["name"] for r in report["results"]}
     assert {"forward", "value_and_grad", "numpy_vectorised", "python_one_at_a_time",
@@ -58,7 +70,6 @@ def test_bench_json_contract():
 def test_ceiling_kernel_does_the_counted_work_in_one_pass():
     # The ceiling is only a ceiling if XLA neither drops nor merges any of the counted
     # functions: count them in the optimised program of one step.
-    import jax
     import jax.numpy as jnp
 
     from ftsmc_experiments.ceiling import MINIMAL_WORK, transcendental_step
@@ -97,19 +108,18 @@ def test_bench_rejects_bad_options():
     assert proc.stderr.strip().count("\n") == 0
 
 
-def test_the_loop_computes_each_sine_once_per_stage_and_none_per_lane_in_libm():
-    # Counted in the optimised program of the default loop (5 lanes: no other axis of the
-    # loop has that size). The arm's sin/cos come from the vectorised polynomial, one pass
-    # per RK4 stage for both angles; the paper force's sine one pass per distinct stage time
+@pytest.mark.slow
+def test_the_loop_computes_each_sine_once_per_stage_and_none_per_lane_in_libm(bench_report):
+    # Counted in the optimised program of the default loop (the bench's forward run over
+    # LANES lanes). The arm's sin/cos come from the vectorised polynomial, one pass per RK4
+    # stage for both angles; the paper force's sine one pass per distinct stage time
     # (t, t + h/2, t + h); XLA's scalar libm sine/cosine appear only in fusions without the
     # batch axis (the reference at the shared time, once per step for the whole batch).
     # Before the arm used the polynomial and the reference was materialized, the same count
     # was 109 libm calls per lane and step.
-    from ftsmc_experiments.loop_hlo import step_counts
-
-    _, setup, scenarios, _, _ = _setup("float64", 5, 5)
-    run = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
-    counts = step_counts(run.lower(setup.system, scenarios).compile().as_text(), 5)
+    forward = next(r for r in bench_report["results"] if r["name"] == "forward")
+    assert forward["batch"] == LANES
+    counts = forward["per_step"]
     assert counts["lane_trig"] == 0
     assert counts["sincos_passes"] == 4 + 3
     assert 0 < counts["shared_trig"]
@@ -119,24 +129,14 @@ def test_the_loop_computes_each_sine_once_per_stage_and_none_per_lane_in_libm():
     assert counts["fusions"] <= 200 and counts["dots"] <= 24
 
 
-def test_the_gradient_stores_its_sines_too():
-    # Reverse mode through the checkpointed step: the backward loop recomputes the step and
-    # needs sin and cos for the tangents. Stored once per stage it runs 11 polynomial passes
-    # per step (the 8 of the recomputed forward and the tangents); not stored, 31.
-    from jax.flatten_util import ravel_pytree
-
-    from ftsmc_experiments.loop_hlo import loops, step_counts
-    from ftsmc_jax import tracking_cost
-
-    _, setup, scenarios, _, _ = _setup("float64", 5, 5)
-    run = make_simulator(setup.grid, setup.metric_config, checkpoint=True)
-    theta0, unravel = ravel_pytree(setup.system.gains)
-
-    def cost(theta):
-        system = setup.system.with_gains(unravel(theta))
-        return jnp.mean(jax.vmap(lambda s: tracking_cost(run, system, s))(scenarios))
-
-    hlo = jax.jit(jax.value_and_grad(cost)).lower(theta0).compile().as_text()
-    counts = [step_counts(hlo, 5, body) for body, _ in loops(hlo)]
+@pytest.mark.slow
+def test_the_gradient_stores_its_sines_too(bench_report):
+    # Reverse mode through the checkpointed step (the bench's value_and_grad over LANES
+    # lanes): the backward loop recomputes the step and needs sin and cos for the tangents.
+    # Stored once per stage it runs 11 polynomial passes per step (the 8 of the recomputed
+    # forward and the tangents); not stored, 31.
+    reverse = next(r for r in bench_report["results"] if r.get("strategy") == "reverse")
+    assert reverse["batch"] == LANES
+    counts = reverse["per_step_of_loops"]
     assert all(c["lane_trig"] == 0 for c in counts)
     assert max(c["sincos_passes"] for c in counts) <= 12

@@ -66,20 +66,19 @@ def test_gradient_finite_from_a_start_on_the_reference(problem, value_and_grad):
     assert np.isfinite(float(value)) and np.all(np.isfinite(np.asarray(grad)))
 
 
-def test_grad_of_vmap_equals_vmap_of_grad():
-    setup = build_setup(resolve_config(overrides=["simulation.t_final=0.1"]))
-    run = make_simulator(setup.grid, setup.metric_config)
-    theta0, unravel = ravel_pytree(setup.system.gains)
-
-    def cost(theta, scenario):
-        return tracking_cost(run, setup.system.with_gains(unravel(theta)), scenario)
-
+def test_grad_of_vmap_equals_vmap_of_grad(problem, value_and_grad):
+    """The gradient of a batch's mean cost, batching inside ``grad``, equals the mean of the
+    per-scenario gradients (the module's compiled single-scenario program, one call each)."""
+    setup, cost, theta0 = problem
     starts = [([0.2, 0.2], [0.0, 0.0]), ([0.1, 0.0], [0.3, -0.2]), ([-0.3, 0.4], [0.0, 1.0])]
-    batch = stack_scenarios([build_scenario(resolve_config(base={"initial": {"q": q, "dq": d}}))
-                             for q, d in starts])
+    scenarios = [build_scenario(resolve_config(base={"initial": {"q": q, "dq": d}}))
+                 for q, d in starts]
+    batch = stack_scenarios(scenarios)
     grad_of_vmap = jax.jit(jax.grad(lambda th: jnp.mean(jax.vmap(cost, (None, 0))(th, batch))))
-    vmap_of_grad = jax.jit(lambda th: jnp.mean(jax.vmap(jax.grad(cost), (None, 0))(th, batch),
-                                               axis=0))
-    a, b = np.asarray(grad_of_vmap(theta0)), np.asarray(vmap_of_grad(theta0))
+    a = np.asarray(grad_of_vmap(theta0))
+    b = np.mean([np.asarray(value_and_grad(theta0, s)[1]) for s in scenarios], axis=0)
     assert np.all(np.isfinite(a))
-    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-14 * np.abs(a).max())
+    # the two differ by rounding only (batched and unbatched kernels round differently, and
+    # 0.5 s of the loop amplifies it): measured 1.3e-10 relative on the smallest component,
+    # 4e-11 of the gradient's norm; batching that mixed or dropped lanes is off by O(1)
+    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.abs(a).max())

@@ -97,10 +97,19 @@ def _history(path):
 
 
 @pytest.fixture(scope="module")
-def tuned(tmp_path_factory):
+def tuned_call(tmp_path_factory):
+    """The whole tuning run, from one Python call (``run_tune``); the command line builds the
+    same spec and calls it (tested below, and the command's own run, interrupted and resumed,
+    writes the same files)."""
     out = tmp_path_factory.mktemp("tune") / "run"
-    assert main([*TUNE, "--out", str(out)]) == 0
-    return out
+    lines = []
+    result = run_tune(TUNE_RUN, out, log=lines.append)
+    return out, result, lines
+
+
+@pytest.fixture(scope="module")
+def tuned(tuned_call):
+    return tuned_call[0]
 
 
 @pytest.mark.slow
@@ -139,21 +148,20 @@ def test_gains_toml_is_a_usable_configuration(tuned):
 
 
 @pytest.mark.slow
-def test_one_python_call_runs_the_same_tuning_as_the_command(tuned, tmp_path):
-    lines = []
-    result = run_tune(TUNE_RUN, tmp_path / "py", log=lines.append)
-    out = tmp_path / "py"
+def test_one_python_call_runs_the_same_tuning_as_the_command(tuned_call):
+    """``ftsmc tune`` parses its options into the spec and calls ``run_tune`` with it: the
+    options of TUNE give TUNE_RUN, and the call's result is the report it wrote. (That the
+    command's own run writes the same files is checked by the resumed run below.)"""
+    from ftsmc_experiments.cli import build_parser, spec_from_args
+
+    out, result, lines = tuned_call
+    args = build_parser().parse_args([*TUNE, "--out", str(out)])
+    assert spec_from_args(TuneSpec, args) == TUNE_RUN and args.out == str(out)
     assert result.out_dir == out and lines
-    for name in ("history.csv", "gains.toml"):
-        assert (out / name).read_text() == (tuned / name).read_text()
     report = json.loads((out / "report.json").read_text())
-    cli_report = json.loads((tuned / "report.json").read_text())
-    timed = ("timing_s", "methods")     # wall times
-    assert {k: v for k, v in report.items() if k not in timed} == \
-        {k: v for k, v in cli_report.items() if k not in timed}
     for name, m in report["methods"].items():
-        assert m["curve"][-1]["held_out_cost"] == cli_report["methods"][name]["curve"][-1][
-            "held_out_cost"] == report["held_out_cost"]["tuned" if name == "gradient" else name]
+        assert m["curve"][-1]["held_out_cost"] == report["held_out_cost"][
+            "tuned" if name == "gradient" else name]
     assert result.held_out_cost == report["held_out_cost"]
     assert float(np.asarray(result.gains.k1)[0]) == report["gains"]["tuned"]["k1_1"]
 
@@ -162,6 +170,7 @@ def test_one_python_call_runs_the_same_tuning_as_the_command(tuned, tmp_path):
 def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monkeypatch):
     import ftsmc_tuning.tuner as tuner_module
 
+    # the command itself (the fixture's run is the Python call)
     out = tmp_path / "interrupted"
     real_save = tuner_module.Tuner.save
 
@@ -176,7 +185,17 @@ def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monke
     assert len(_history(out / "history.csv")) == 2
     assert main([*TUNE, "--out", str(out)]) == 2          # refused without --resume
     assert main([*TUNE, "--out", str(out), "--resume"]) == 0
-    assert (out / "history.csv").read_text() == (tuned / "history.csv").read_text()
+    for name in ("history.csv", "gains.toml"):
+        assert (out / name).read_text() == (tuned / name).read_text()
+    # the whole report too (baselines and verification run after the resumed steps), less
+    # the wall times
+    report, python_report = (json.loads((d / "report.json").read_text()) for d in (out, tuned))
+    timed = ("timing_s", "methods")
+    assert {k: v for k, v in report.items() if k not in timed} == \
+        {k: v for k, v in python_report.items() if k not in timed}
+    for name, m in report["methods"].items():
+        assert m["curve"][-1]["held_out_cost"] == python_report["methods"][name]["curve"][-1][
+            "held_out_cost"]
 
 
 @pytest.mark.parametrize("bad, where", [(["--steps", "0"], "--steps"),
