@@ -391,7 +391,9 @@ def make_adaptive_simulator(t_final: float, save_every: float,
         step = lambda c: loop.attempt(system, scenario, c)[0]  # noqa: E731
         decisions, samples = None, None
         if differentiable or replay:
-            body = jax.checkpoint(lambda c, d: loop.attempt(system, scenario, c, d))
+            # prevent_cse=False: inside a scan the remat needs no CSE barrier (jax.checkpoint)
+            body = jax.checkpoint(lambda c, d: loop.attempt(system, scenario, c, d),
+                                  prevent_cse=False)
             carry, decisions = jax.lax.scan(body, carry, replayed, length=tol.max_steps)
         elif save:
             # one while loop per sample interval, the sample a scan output: under vmap a

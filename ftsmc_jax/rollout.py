@@ -79,7 +79,10 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
             return x1, metrics_update(metric_config, steady_start, acc, t, h, out, x), out
 
         if checkpoint:
-            step = jax.checkpoint(step)
+            # Every call of ``step`` is inside a scan, where the remat needs no barrier
+            # against common-subexpression elimination (the docstring of jax.checkpoint);
+            # without the barriers the backward loop runs 1.17x faster (BENCHMARKS.md)
+            step = jax.checkpoint(step, prevent_cse=False)
 
         x = initial_state(system, scenario)
         _, out0 = fun(jnp.zeros((), dtype), x)
