@@ -12,7 +12,8 @@ safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejec
 retried from the same state with a smaller step. An accepted step across a kink of the law (a
 zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
 Hoelder-continuous) is retried as a step that ends at the kink: the error estimate is not to
-be trusted across it (``_KINK_MARGIN``).
+be trusted across it (``_KINK_MARGIN``). Next to a kink it is too small as well, so the error
+norm of a step that ends at, starts from or crosses one is scaled up (``_KINK_SAFETY``).
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
 in every stage, chart controllers are stepped in the surface chart, and the metrics are
@@ -164,6 +165,19 @@ _PACE_GRACE = 10
 #: error control). A kink within the margin moves the error by
 #: about margin^(1 + a) of a straddling step's (the margin is a choice, not tuned).
 _KINK_MARGIN = 0.05
+#: ... and the error norm of a step next to a kink (one that crosses it inside the margin, or
+#: ends or starts within the margin of it) is taken this many times larger. Why: on either
+#: side of a kink the solution's rate behaves like |t - t_k|^a (a = a2 for S, a1 for e), and
+#: the pair's two solutions, built from the same stages, miss it alike, so their difference
+#: underestimates the error. Measured (case 03 of the accuracy cases at rtol 1e-10, the S2
+#: crossing at 4.58 ms, local errors against 2000 sub-steps): the step that ends exactly at
+#: the crossing 6.1e-8 against an estimate of 1.2e-8 (5x), the steps from it 2.4e-8 against
+#: 6.6e-10 (h = 2e-6 s) and 3.0e-9 against 8.2e-11 (h = 5e-7 s), 37x, both scaling like
+#: h^1.5 (a2 = 0.5). So the error made at a kink was 5-40x the tolerance, by a factor that
+#: depended on where the steps fell, and tightening the tolerance 10x cut a run's error by as
+#: little as 1.8x; with the factor, 10x to 23x on the cases where the kinks dominated
+#: (BENCHMARKS.md, "Error estimates next to the law's kinks").
+_KINK_SAFETY = 30.0
 
 
 def kink_fraction(k0, k1):
@@ -173,6 +187,15 @@ def kink_fraction(k0, k1):
     cross = (k0 * k1 < 0)
     theta = jnp.where(cross, k0 / jnp.where(cross, k0 - k1, 1.0), 1.0)
     return jnp.min(theta, initial=1.0)
+
+
+def kink_adjacent(k0, k1, near):
+    """Whether some kink value ``k0 -> k1`` (at a step's start and end) is zero inside the
+    step or within ``near`` of its length before its start or after its end, by linear
+    extrapolation: the step crosses a kink, ends at one or starts from one."""
+    d = k0 - k1
+    theta = k0 / jnp.where(d != 0, d, 1.0)
+    return jnp.any((d != 0) & (theta >= -near) & (theta <= 1 + near)) | jnp.any(k0 == 0)
 
 
 def sample_count(t_final: float, save_every: float) -> int:
@@ -266,13 +289,18 @@ def adaptive_loop(t_final: float, save_every: float,
         step = method.step(rhs, t, y, h, k1)
         y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
+        kinks0 = system.controller.kinks(out_start)
+        kinks1 = system.controller.kinks(out_end)
+        if land_on_kinks:
+            # the estimate next to a kink is too small (_KINK_SAFETY)
+            near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
+            norm = norm * jnp.where(near, _KINK_SAFETY, 1.0)
         finite = jnp.isfinite(norm)
         at_floor = h <= tol.h_min
         accept = (finite & (norm <= 1.0)) | at_floor
         # a kink of the law inside the step (_KINK_MARGIN): retry with the step ending at it;
         # a decision like the step size, so held constant under differentiation
-        theta = jax.lax.stop_gradient(kink_fraction(system.controller.kinks(out_start),
-                                                    system.controller.kinks(out_end)))
+        theta = jax.lax.stop_gradient(kink_fraction(kinks0, kinks1))
         land = (accept & (theta > _KINK_MARGIN) & (theta < 1 - _KINK_MARGIN) & ~at_floor
                 & land_on_kinks)
         accept = accept & ~land

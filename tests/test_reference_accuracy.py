@@ -177,35 +177,42 @@ ROUNDING_FLOOR = 1e-11
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met decade by decade: with steps landed on the "
-                   "law's kinks the default's errors are 7x smaller (largest 8.5e-9 rad), but "
-                   "from rtol 1e-9 the error falls less than 5x on 13 of the 26 cases; on 00, "
-                   "19, 20, 21 a 5x cut is below their references' own disagreement, 03, 12, "
-                   "23 make their error in the stiff start, where the explicit pair's steps "
-                   "follow its stability rather than the tolerance (BENCHMARKS.md, 'Steps "
-                   "landed on the law's kinks')")
+@pytest.mark.xfail(strict=True, reason="not met on two torque-limited cases (18, "
+                   "torque-limited: 1.8x and 1.7x), whose error is made where a joint's torque "
+                   "enters or leaves the limit, a corner no step lands on; with the error norm "
+                   "scaled up next to the law's kinks every other judged case falls >= 5x "
+                   "(BENCHMARKS.md, 'Error estimates next to the law's kinks')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
-    default sits where the error still follows the tolerance). Below the default the
-    sensitive case's error is ~1e-7 and no longer falls steadily: the rounding of 2 s of
-    steps, amplified ~1e4 as the loop's own truncation error is (its value changes with a
-    lane's position in a batch)."""
+    default sits where the error still follows the tolerance). The errors are measured
+    against a reference that is itself uncertain by about its two methods' disagreement
+    (``gap``): a case where a 5x cut would be below the gap cannot show one and is not
+    judged, and the default's error may exceed a fifth of the looser one by the gap.
+    Below the default the sensitive case's error is ~1e-8 and no longer falls steadily: the
+    rounding of 2 s of steps, amplified ~1e4 as the loop's own truncation error is (its value
+    changes with a lane's position in a batch)."""
     from ftsmc_jax.schema import DEFAULT_RTOL
 
     cases = all_cases()
     rtol = DEFAULT_RTOL["float64"] * 10
     loose = _errors(cases, extra=[f"simulation.rtol={rtol:g}"])
     default = _default_errors()
+    gaps = _gaps()
     _show(f"rtol {rtol:g}", loose)
-    slow = {}
+    slow, unseen = {}, []
     for name, (e, flagged) in default.items():
         e_loose, flagged_loose = loose[name]
         if e is None or flagged or flagged_loose or e_loose <= ROUNDING_FLOOR:
             continue
-        if not e <= e_loose / 5:
-            slow[name] = (e_loose, e)
-    assert not slow, f"10x tighter rtol cut the error less than 5x: {slow}"
+        gap = gaps[name][2]
+        if e_loose / 5 <= gap:
+            unseen.append(name)
+        elif not e <= e_loose / 5 + gap:
+            slow[name] = (e_loose, e, gap)
+    print(f"\na 5x cut below the references' disagreement (not judged): {unseen}")
+    assert len(unseen) <= len(cases) * (1 - JUDGED_SHARE), f"too few judged: {unseen}"
+    assert not slow, f"10x tighter rtol cut the error less than 5x (loose, default, gap): {slow}"
 
 
 # ------------------------------------------------------------ torque limit, fixed-step RK4
