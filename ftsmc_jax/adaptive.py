@@ -192,7 +192,8 @@ def kink_fraction(k0, k1):
 def kink_adjacent(k0, k1, near):
     """Whether some kink value ``k0 -> k1`` (at a step's start and end) is zero inside the
     step or within ``near`` of its length before its start or after its end, by linear
-    extrapolation: the step crosses a kink, ends at one or starts from one."""
+    extrapolation, or is exactly zero at the start (as after a step landed on the kink): the
+    step crosses a kink, ends at one or starts from one."""
     d = k0 - k1
     theta = k0 / jnp.where(d != 0, d, 1.0)
     return jnp.any((d != 0) & (theta >= -near) & (theta <= 1 + near)) | jnp.any(k0 == 0)

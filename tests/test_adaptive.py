@@ -10,7 +10,7 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from ftsmc_jax import build_setup, resolve_config
-from ftsmc_jax.adaptive import Tolerances, make_adaptive_simulator
+from ftsmc_jax.adaptive import Tolerances, kink_adjacent, make_adaptive_simulator
 from ftsmc_jax.embedded_pairs import dopri5_dense, dopri5_step
 from ftsmc_jax.simulator import simulator
 
@@ -183,6 +183,21 @@ def test_event_times_between_steps_have_the_order_of_the_hermite_interpolant():
     assert all(3.5 < np.log2(a / b) < 4.8 for a, b in zip(herm, herm[1:])), herm
     assert all(1.5 < np.log2(a / b) < 2.5 for a, b in zip(lin, lin[1:])), lin
     assert herm[-1] < lin[-1] / 100
+
+
+def test_a_step_is_next_to_a_kink_when_it_crosses_ends_at_or_starts_from_one():
+    """``kink_adjacent``, whose steps get the scaled error norm (adaptive._KINK_SAFETY): the
+    kink values' zero, by linear extrapolation, inside the step or within the margin of
+    either end; not a value that moves away from zero or stays clear of it."""
+    near = lambda k0, k1: bool(kink_adjacent(jnp.asarray(k0), jnp.asarray(k1), 0.05))  # noqa
+    assert near([1.0], [-1.0])                 # crosses at the middle
+    assert near([1.0], [0.03])                 # zero 3 % of the step after its end
+    assert near([0.02], [1.0])                 # zero 2 % of the step before its start
+    assert near([0.0, 5.0], [1.0, 4.0])        # starts on one (a landed step's end)
+    assert not near([1.0], [0.1])              # zero 11 % after the end
+    assert not near([0.1], [1.0])              # zero 11 % before the start
+    assert not near([1.0, -2.0], [2.0, -3.0])  # moving away from zero
+    assert not near([1.0], [1.0])              # constant, nonzero
 
 
 def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
