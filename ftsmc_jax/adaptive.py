@@ -9,10 +9,11 @@ estimate), measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` 
 state (arm, velocity filter, network weights), accepts the step when the norm is <= 1 and
 proposes the next step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h *
 safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejected step is
-retried from the same state with a smaller step. An accepted step across a kink of the law (a
+retried from the same state with a smaller step. An accepted step across a kink of the loop (a
 zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
-Hoelder-continuous) is retried as a step that ends at the kink: the error estimate is not to
-be trusted across it (``_KINK_MARGIN``). Next to a kink it is too small as well, so the error
+Hoelder-continuous, and with a torque limit a joint's commanded torque reaching it:
+``loop_kinks``) is retried as a step that ends at the kink: the error estimate is not to be
+trusted across it (``_KINK_MARGIN``). Next to a kink it is too small as well, so the error
 norm of a step that ends at, starts from or crosses one is scaled up (``_KINK_SAFETY``).
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
@@ -49,7 +50,8 @@ through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5
 the explicit pair; RODAS, which is L-stable, gets through them (docs/model.md §6).
 
 A trajectory is flagged ``inaccurate`` when it stalled, used up ``max_steps`` before
-``t_final``, or had to accept a step at the floor ``h_min`` with its error norm above 1.
+``t_final``, or had to accept a step at the floor (``h_min``, or 4 units in the last place of
+t: ``_TIME_ULPS``) with its error norm above 1.
 """
 from __future__ import annotations
 
@@ -69,9 +71,10 @@ from .surface_chart import enter_chart, run_chart
 @dataclasses.dataclass(frozen=True)
 class Tolerances:
     """Static settings of the error control: rtol, atol (of the error norm), max_steps (step
-    attempts per trajectory), h_first (the first attempt), h_min (the floor: a step there is
-    accepted and the trajectory flagged), safety and the PI exponents, the limits of one
-    change of step (``factor_min``, ``factor_max``); the PI exponents are
+    attempts per trajectory), h_first (the first attempt), h_min (the floor, raised to 4
+    units in the last place of t where the precision needs it: a step there is accepted, and
+    the trajectory flagged if its error norm is above 1), safety and the PI exponents, the
+    limits of one change of step (``factor_min``, ``factor_max``); the PI exponents are
     ``pi_integral / k`` and ``pi_proportional / k`` with ``k`` the method's error order."""
 
     rtol: float = 1e-8
@@ -154,7 +157,7 @@ _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
 _PACE_GRACE = 10
 
 
-#: a kink of the law (a zero crossing of ``Controller.kinks``) inside an accepted step, more
+#: a kink of the loop (a zero crossing of ``loop_kinks``) inside an accepted step, more
 #: than this fraction of the step from either end, sends the step back to end at the kink.
 #: Why: across a point where the right-hand side is only Hoelder-continuous (sig(S)^a2 of (9)
 #: at S = 0) the pair's error estimate misses much of the error, by a factor that depends on
@@ -180,6 +183,16 @@ _KINK_MARGIN = 0.05
 _KINK_SAFETY = 30.0
 
 
+#: the step floor is at least this many units in the last place of t: a shorter step does not
+#: move t (t + h == t in the precision). Why: in float32 (eps 1.2e-7) the floor h_min = 1e-14
+#: is far below what t resolves (9e-10 s at t = 9.5 ms), and a step landing on a kink less
+#: than one unit ahead never reached it (measured: the torque-limited paper start under
+#: RODAS in float32, its joint-2 command 1.5 N m from the limit and moving ~1e9 N m/s, stuck
+#: at t = 9.533 ms for 20,000 attempts and halted by the pace check). In float64 the floor is
+#: h_min up to t = 11 s.
+_TIME_ULPS = 4
+
+
 def kink_fraction(k0, k1):
     """The first zero crossing of the kink values ``k0 -> k1`` (at a step's start and end) as a
     fraction of the step, by linear interpolation; 1 where none changes sign (a value that
@@ -197,6 +210,18 @@ def kink_adjacent(k0, k1, near):
     d = k0 - k1
     theta = k0 / jnp.where(d != 0, d, 1.0)
     return jnp.any((d != 0) & (theta >= -near) & (theta <= 1 + near)) | jnp.any(k0 == 0)
+
+
+def loop_kinks(system: System, signals):
+    """The values, from the signals at one instant, whose zero crossings are the loop's kinks:
+    the law's (``Controller.kinks``) and, with a torque limit, ``|tau_command| - limit`` per
+    joint, the clip's corners. Why the corners: there the loop's rate has a corner too, and
+    on the torque-limited accuracy cases the error made at them did not follow the tolerance
+    (BENCHMARKS.md, "Steps landed on the torque limit's corners")."""
+    law = system.controller.kinks(signals)
+    if not system.torque_limited:
+        return law
+    return jnp.concatenate([law, jnp.abs(signals.tau_command) - system.torque_limit])
 
 
 def sample_count(t_final: float, save_every: float) -> int:
@@ -226,7 +251,7 @@ def adaptive_loop(t_final: float, save_every: float,
     """The pieces of the loop (:class:`AdaptiveLoop`) with the embedded pair ``method``
     (``ftsmc_jax.embedded_pairs``); ``buffered``: samples in a buffer carried by the loop (the
     scan of the differentiable loop) rather than one slot; ``land_on_kinks``: steps end at the
-    law's kinks (``_KINK_MARGIN``)."""
+    loop's kinks (``loop_kinks``, ``_KINK_MARGIN``)."""
     steady_start = metric_config.steady_start(t_final)
     n_samples = sample_count(t_final, save_every)
     tol = tolerances
@@ -290,16 +315,19 @@ def adaptive_loop(t_final: float, save_every: float,
         step = method.step(rhs, t, y, h, k1)
         y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
-        kinks0 = system.controller.kinks(out_start)
-        kinks1 = system.controller.kinks(out_end)
+        kinks0 = loop_kinks(system, out_start)
+        kinks1 = loop_kinks(system, out_end)
         if land_on_kinks:
             # the estimate next to a kink is too small (_KINK_SAFETY)
             near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
             norm = norm * jnp.where(near, _KINK_SAFETY, 1.0)
         finite = jnp.isfinite(norm)
-        at_floor = h <= tol.h_min
+        # the floor: h_min, or where the precision cannot tell t + h from t (_TIME_ULPS)
+        floor = jnp.maximum(jnp.asarray(tol.h_min, dtype),
+                            _TIME_ULPS * jnp.finfo(dtype).eps * jnp.abs(t))
+        at_floor = h <= floor
         accept = (finite & (norm <= 1.0)) | at_floor
-        # a kink of the law inside the step (_KINK_MARGIN): retry with the step ending at it;
+        # a kink of the loop inside the step (_KINK_MARGIN): retry with the step ending at it;
         # a decision like the step size, so held constant under differentiation
         theta = jax.lax.stop_gradient(kink_fraction(kinks0, kinks1))
         land = (accept & (theta > _KINK_MARGIN) & (theta < 1 - _KINK_MARGIN) & ~at_floor
@@ -314,7 +342,7 @@ def adaptive_loop(t_final: float, save_every: float,
         shrink = tol.safety * safe_norm ** (-1 / k_err)
         factor = jnp.clip(jnp.where(accept, grow, jnp.minimum(shrink, 1.0)),
                           tol.factor_min, tol.factor_max)
-        h_next = jnp.maximum(jnp.where(land, theta * h, h * factor), tol.h_min)
+        h_next = jnp.maximum(jnp.where(land, theta * h, h * factor), floor)
         t1 = t + h
         new_acc = metrics_update_interval(metric_config, steady_start, acc, t, t1,
                                           out_start, out_end, y1)

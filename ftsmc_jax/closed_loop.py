@@ -72,9 +72,11 @@ class LoopState:
 
 @pytree_dataclass
 class Outputs:
-    """Signals at one instant, each (n,): q, dq, q_ref, e, de, tau, S (the controller's
-    surface), disturbance (true composite w), disturbance_estimate (the controller's
-    compensation, ``W^T psi`` for the network; zeros without one)."""
+    """Signals at one instant, each (n,): q, dq, q_ref, e, de, tau (applied, after the
+    actuator limit), tau_command (what the law asks for, before the limit: where it crosses
+    the limit the loop has a corner), S (the controller's surface), disturbance (true
+    composite w), disturbance_estimate (the controller's compensation, ``W^T psi`` for the
+    network; zeros without one)."""
 
     q: jax.Array
     dq: jax.Array
@@ -82,6 +84,7 @@ class Outputs:
     e: jax.Array
     de: jax.Array
     tau: jax.Array
+    tau_command: jax.Array
     S: jax.Array
     disturbance: jax.Array
     disturbance_estimate: jax.Array
@@ -116,7 +119,7 @@ def closed_loop_parts(system: System, scenario: Scenario, t, x: LoopState):
     # the way to q'' so that the surface chart cancels the singular one exactly.
     tau_regular, tau_singular = command.torque, command.singular_torque
     singular_command = tau_singular
-    tau = tau_regular + tau_singular
+    tau = tau_command = tau_regular + tau_singular
     unclipped = jnp.ones_like(tau)
     if system.torque_limited:
         unclipped = (jnp.abs(tau) < system.torque_limit).astype(tau.dtype)
@@ -127,7 +130,8 @@ def closed_loop_parts(system: System, scenario: Scenario, t, x: LoopState):
     ddq = ddq_regular + solve_small(nominal.M, tau_singular) / (1 + scenario.errors.mass)
     w = composite_disturbance(nominal, scenario.errors, x.dq, ddq, force)
     dx = LoopState(q=x.dq, dq=ddq, controller=command.state_rate)
-    out = Outputs(q=x.q, dq=x.dq, q_ref=qd, e=e, de=de, tau=tau, S=command.S, disturbance=w,
+    out = Outputs(q=x.q, dq=x.dq, q_ref=qd, e=e, de=de, tau=tau, tau_command=tau_command,
+                  S=command.S, disturbance=w,
                   disturbance_estimate=command.disturbance_estimate)
     return dx, out, AccelerationParts(regular=ddq_regular, singular_command=singular_command,
                                        unclipped=unclipped)

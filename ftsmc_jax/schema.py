@@ -81,9 +81,10 @@ def _check_tolerance(cfg):
                           f"use >= {FLOAT32_RTOL:g} with simulation.precision = float32")
 
 
-#: signals sampled per joint in a saved trajectory, and the copies of them a run holds at
-#: once (the scan's output, the concatenated samples, the host copy)
-SAMPLED_SIGNALS, SAMPLE_COPIES = 9, 3
+#: signals sampled per joint in a saved trajectory (the fields of ``closed_loop.Outputs``), and
+#: the copies of them a run holds at once (the scan's output, the concatenated samples, the
+#: host copy)
+SAMPLED_SIGNALS, SAMPLE_COPIES = 10, 3
 
 
 def _check_sample_size(cfg):

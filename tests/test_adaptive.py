@@ -10,7 +10,9 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from ftsmc_jax import build_setup, resolve_config
-from ftsmc_jax.adaptive import Tolerances, kink_adjacent, make_adaptive_simulator
+from ftsmc_jax.adaptive import (_KINK_MARGIN, Tolerances, adaptive_loop, kink_adjacent,
+                                make_adaptive_simulator)
+from ftsmc_jax.closed_loop import closed_loop_rhs
 from ftsmc_jax.embedded_pairs import dopri5_dense, dopri5_step
 from ftsmc_jax.simulator import simulator
 
@@ -198,6 +200,40 @@ def test_a_step_is_next_to_a_kink_when_it_crosses_ends_at_or_starts_from_one():
     assert not near([0.1], [1.0])              # zero 11 % before the start
     assert not near([1.0, -2.0], [2.0, -3.0])  # moving away from zero
     assert not near([1.0], [1.0])              # constant, nonzero
+
+
+def test_steps_end_at_the_torque_limits_corners():
+    """Where a joint's commanded torque reaches the 50 N m limit the clip has a corner: every
+    accepted step that passes one passes it within the landing margin of one of its ends
+    (adaptive.loop_kinks). Unlanded, this start's steps pass two of its three corners at
+    34-40 % of a step (measured)."""
+    from ftsmc_jax.simulator import _adaptive_settings
+
+    limit = 50.0
+    s = build_setup(resolve_config(overrides=DOPRI5 + [
+        "simulation.t_final=0.05", f"controller.torque_limit={limit}",
+        "disturbance.amplitude=4.14", "plant.mass_error=-0.28", "plant.coriolis_error=0.023",
+        "plant.gravity_error=-0.29", "initial.q=[0.3, -0.4]", "initial.dq=[0.07, 0.0]"]))
+    loop = adaptive_loop(*_adaptive_settings(s))
+
+    def attempts(system, scenario):
+        def body(c, _):
+            c = loop.attempt(system, scenario, c)[0]
+            return c, (c.t, c.y)
+        return jax.lax.scan(body, loop.start(system, scenario), None, length=4000)[1]
+
+    t, y = jax.jit(attempts)(s.system, s.scenario)
+    signals = jax.jit(jax.vmap(lambda t, x: closed_loop_rhs(s.system, s.scenario, t, x)[1]))(t, y)
+    command, t = np.asarray(signals.tau_command), np.asarray(t)
+    # the signal is the torque before the limit: the applied one is its clip
+    np.testing.assert_array_equal(np.asarray(signals.tau), np.clip(command, -limit, limit))
+    ends = np.concatenate([[True], np.diff(t) > 0])          # the accepted steps' ends
+    k = np.abs(command)[ends] - limit
+    a, b = k[:-1], k[1:]
+    crossing = a * b < 0
+    theta = a[crossing] / (a[crossing] - b[crossing])
+    assert crossing.sum() >= 3 and t[-1] > 5e-3, (crossing.sum(), t[-1])
+    assert np.all((theta <= _KINK_MARGIN) | (theta >= 1 - _KINK_MARGIN)), theta
 
 
 def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():

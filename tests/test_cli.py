@@ -32,9 +32,12 @@ def test_simulate_writes_the_contract(simulated):
     data = np.load(simulated / "trajectory.npz")
     t = data["t"]
     np.testing.assert_allclose(t, np.arange(11) * 0.005, atol=1e-12)
-    for key in ("q", "dq", "q_ref", "tau", "S", "disturbance", "disturbance_estimate"):
+    for key in ("q", "dq", "q_ref", "tau", "tau_command", "S", "disturbance",
+                "disturbance_estimate"):
         assert data[key].shape == (11, 2), key
         assert np.all(np.isfinite(data[key]))
+    # without a torque limit the torque applied is the torque commanded
+    np.testing.assert_array_equal(data["tau_command"], data["tau"])
     np.testing.assert_allclose(data["q"][0], [0.2, 0.2])
     np.testing.assert_allclose(data["q_ref"][:, 0], 0.14 * np.sin(0.5 * t), atol=1e-14)
     metrics = json.loads((simulated / "metrics.json").read_text())

@@ -10,7 +10,8 @@ import pytest
 from ftsmc_jax import controllers
 from ftsmc_jax.config import ConfigError, resolve_config, to_toml, validate
 from ftsmc_jax._machine import memory_bytes
-from ftsmc_jax.schema import SECTIONS, readme_table
+from ftsmc_jax.many_runs import SIGNALS
+from ftsmc_jax.schema import SAMPLED_SIGNALS, SECTIONS, readme_table
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -88,13 +89,16 @@ def test_a_study_default_is_derived_under_the_file_and_the_overrides(tmp_path):
 
 
 def test_a_trajectory_that_cannot_fit_in_memory_is_refused_before_any_work():
-    # 1e9 s sampled every 1 ms: 1e12 samples of 9 signals x 2 joints, far beyond any memory
+    # 1e9 s sampled every 1 ms: 1e12 samples of 10 signals x 2 joints, far beyond any memory
     with pytest.raises(ConfigError) as info:
         resolve_config(overrides=["simulation.t_final=1e9"])
     message = str(info.value)
     assert message.startswith("simulation.t_final:") and "\n" not in message
     assert "TiB" in message or "PiB" in message
-    # the largest horizon that fits passes (and its size is what the check says)
-    fits = memory_bytes() / (9 * 2 * 8 * 3) * 1e-3 * 0.9
+    # the largest horizon that fits passes (and its size is what the check says: every
+    # signal a saved trajectory holds, three copies)
+    fits = memory_bytes() / (len(SIGNALS) * 2 * 8 * 3) * 1e-3 * 0.9
     resolve_config(overrides=[f"simulation.t_final={round(fits)}.0",
                               "simulation.dt=0.001", "simulation.dt_first=0.001"])
+    # the memory check counts every signal a saved trajectory holds
+    assert SAMPLED_SIGNALS == len(SIGNALS)

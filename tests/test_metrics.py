@@ -9,7 +9,7 @@ from ftsmc_jax import MetricConfig, Outputs, metrics_from_samples
 
 def synthetic(t, e, tau, S):
     z = jnp.zeros_like(e)
-    return Outputs(q=e, dq=z, q_ref=z, e=e, de=z, tau=tau, S=S, disturbance=z,
+    return Outputs(q=e, dq=z, q_ref=z, e=e, de=z, tau=tau, tau_command=tau, S=S, disturbance=z,
                    disturbance_estimate=z)
 
 

@@ -177,11 +177,11 @@ ROUNDING_FLOOR = 1e-11
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met on two torque-limited cases (18, "
-                   "torque-limited: 1.8x and 1.7x), whose error is made where a joint's torque "
-                   "enters or leaves the limit, a corner no step lands on; with the error norm "
-                   "scaled up next to the law's kinks every other judged case falls >= 5x "
-                   "(BENCHMARKS.md, 'Error estimates next to the law's kinks')")
+@pytest.mark.xfail(strict=True, reason="not met on one torque-limited case (23: 4.4x, 4 % "
+                   "short with its gap allowed), whose error at the default is made at an S2 "
+                   "crossing with neither torque clipped; with steps landed on the torque "
+                   "limit's corners every other judged case falls >= 5x (BENCHMARKS.md, "
+                   "'Steps landed on the torque limit's corners')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
