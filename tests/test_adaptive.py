@@ -10,11 +10,10 @@ import pytest
 from jax.flatten_util import ravel_pytree
 
 from ftsmc_jax import build_setup, resolve_config
-from ftsmc_jax.adaptive import (_KINK_MARGIN, Tolerances, adaptive_loop, kink_adjacent,
-                                make_adaptive_simulator)
+from ftsmc_jax.adaptive import _KINK_MARGIN, Tolerances, kink_adjacent, make_adaptive_simulator
 from ftsmc_jax.closed_loop import closed_loop_rhs
 from ftsmc_jax.embedded_pairs import dopri5_dense, dopri5_step
-from ftsmc_jax.simulator import simulator
+from ftsmc_jax.simulator import adaptive_pieces, simulator
 
 DOPRI5 = ["simulation.method=dopri5"]
 
@@ -207,14 +206,12 @@ def test_steps_end_at_the_torque_limits_corners():
     accepted step that passes one passes it within the landing margin of one of its ends
     (adaptive.loop_kinks). Unlanded, this start's steps pass two of its three corners at
     34-40 % of a step (measured)."""
-    from ftsmc_jax.simulator import _adaptive_settings
-
     limit = 50.0
     s = build_setup(resolve_config(overrides=DOPRI5 + [
         "simulation.t_final=0.05", f"controller.torque_limit={limit}",
         "disturbance.amplitude=4.14", "plant.mass_error=-0.28", "plant.coriolis_error=0.023",
         "plant.gravity_error=-0.29", "initial.q=[0.3, -0.4]", "initial.dq=[0.07, 0.0]"]))
-    loop = adaptive_loop(*_adaptive_settings(s))
+    loop = adaptive_pieces(s)
 
     def attempts(system, scenario):
         def body(c, _):
