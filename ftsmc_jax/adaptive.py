@@ -180,6 +180,15 @@ _KINK_MARGIN = 0.05
 #: depended on where the steps fell, and tightening the tolerance 10x cut a run's error by as
 #: little as 1.8x; with the factor, 10x to 23x on the cases where the kinks dominated
 #: (BENCHMARKS.md, "Error estimates next to the law's kinks").
+#: The factor does not apply to a step at the floor: such a step is taken whatever its norm
+#: and flags the trajectory when the norm is above 1, so the factor, a margin for choosing
+#: steps, would flag steps whose estimate is within the tolerance. That is sound there:
+#: across a kink the error a step can miss is bounded by the variation of the Hoelder term
+#: over the step, which at h ~ 1e-14 s is of the order of atol. Measured (accuracy case 18
+#: under RODAS, a corner of the clip 2e-15 s after an e2 crossing, which no step can land
+#: on): floor steps with estimates of 0.4 and 0.8 flagged the run (scaled, 12 and 24), which
+#: is within 3.7e-11 rad of DOP853 and Radau over 2 s (BENCHMARKS.md, "Steps forced at the
+#: floor").
 _KINK_SAFETY = 30.0
 
 
@@ -317,15 +326,16 @@ def adaptive_loop(t_final: float, save_every: float,
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
         kinks0 = loop_kinks(system, out_start)
         kinks1 = loop_kinks(system, out_end)
-        if land_on_kinks:
-            # the estimate next to a kink is too small (_KINK_SAFETY)
-            near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
-            norm = norm * jnp.where(near, _KINK_SAFETY, 1.0)
-        finite = jnp.isfinite(norm)
         # the floor: h_min, or where the precision cannot tell t + h from t (_TIME_ULPS)
         floor = jnp.maximum(jnp.asarray(tol.h_min, dtype),
                             _TIME_ULPS * jnp.finfo(dtype).eps * jnp.abs(t))
         at_floor = h <= floor
+        if land_on_kinks:
+            # the estimate next to a kink is too small (_KINK_SAFETY); a step at the floor,
+            # which is taken whatever its norm, is judged by the estimate alone
+            near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
+            norm = norm * jnp.where(near & ~at_floor, _KINK_SAFETY, 1.0)
+        finite = jnp.isfinite(norm)
         accept = (finite & (norm <= 1.0)) | at_floor
         # a kink of the loop inside the step (_KINK_MARGIN): retry with the step ending at it;
         # a decision like the step size, so held constant under differentiation

@@ -233,6 +233,34 @@ def test_steps_end_at_the_torque_limits_corners():
     assert np.all((theta <= _KINK_MARGIN) | (theta >= 1 - _KINK_MARGIN)), theta
 
 
+def test_a_step_forced_at_the_floor_is_judged_by_the_estimate():
+    """Joint 2 starts exactly on its reference and moving (e2 = 0, e2' = 1 rad/s) under the
+    50 N m limit. There the singular part of (10) is taken as zero, so the first stage sees
+    an unclipped torque that a moment later is past the limit: both pairs fall to the step
+    floor, next to the e2 kink. Their estimates there are within the tolerance, so neither
+    run is flagged, and the two pairs agree. With the 30x factor next to a kink applied to
+    the floor step as well, RODAS's run was flagged (estimate 0.33, judged as 10)."""
+    from ftsmc_jax.reference import reference
+
+    limit = 50.0
+    plain = build_setup(resolve_config(overrides=[f"controller.torque_limit={limit}"]))
+    qd, dqd, _ = map(np.asarray, reference(plain.system.reference, jnp.asarray(0.0)))
+    start = [f"initial.q=[{float(qd[0] + 0.01)!r}, {float(qd[1])!r}]",
+             f"initial.dq=[{float(dqd[0])!r}, {float(dqd[1] + 1.0)!r}]"]
+    finals = []
+    for method in ("dopri5", "rodas4"):
+        s = build_setup(resolve_config(overrides=start + [
+            f"controller.torque_limit={limit}", "simulation.t_final=0.001",
+            f"simulation.method={method}"]))
+        r = jax.jit(simulator(s))(s.system, s.scenario)
+        assert float(r.steps.min_step) <= Tolerances().h_min, (method, r.steps.min_step)
+        assert not bool(r.steps.inaccurate), (method, r.steps.max_error_norm)
+        assert float(r.steps.max_error_norm) <= 1.0, method
+        finals.append(np.concatenate([np.asarray(r.final_state.q),
+                                      np.asarray(r.final_state.dq)]))
+    np.testing.assert_allclose(finals[0], finals[1], rtol=0, atol=1e-9)
+
+
 def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
     """A torque-limited start whose loop turns stiff (one joint clipped, the other not: the
     step size falls to ~5e-10 s): the pace check halts it within a few windows of attempts,
