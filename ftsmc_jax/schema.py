@@ -7,9 +7,11 @@ controller brings its own sections (``ftsmc_jax.controllers``); they follow ``[c
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 from ._machine import format_bytes, memory_bytes
+from .closed_loop import Outputs
 from .config_keys import (ABOVE_ONE, CHOICE, DERIVED, INTEGER, LIST, MODEL_ERROR, NONNEGATIVE,
                           PER_JOINT, POSITIVE, UNIT_INTERVAL, ConfigError, Key, Section)
 from .controllers import controller_sections, names
@@ -84,7 +86,7 @@ def _check_tolerance(cfg):
 #: signals sampled per joint in a saved trajectory (the fields of ``closed_loop.Outputs``), and
 #: the copies of them a run holds at once (the scan's output, the concatenated samples, the
 #: host copy)
-SAMPLED_SIGNALS, SAMPLE_COPIES = 10, 3
+SAMPLED_SIGNALS, SAMPLE_COPIES = len(dataclasses.fields(Outputs)), 3
 
 
 def _check_sample_size(cfg):
