@@ -9,6 +9,14 @@ def memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def host_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:   # not on Linux
+        return os.cpu_count() or 1
+
+
 def format_bytes(size: float) -> str:
     """``size`` bytes in binary units, three significant digits (``"393 TiB"``)."""
     for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):

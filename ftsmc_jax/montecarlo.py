@@ -12,11 +12,17 @@ Several processes (``num_processes=P, process_id=I``, optionally under
 ``jax.distributed.initialize`` with a ``coordinator`` HOST:PORT) each take the chunks
 ``c % P == I`` of the same output folder; process 0 waits for all of them and merges.
 
+Within a process, ``workers`` chunks are computed at once, one Python thread each (default:
+one per core and device). XLA runs an error-controlled slice on one core (its lane queue is
+a loop over 64 lanes, too small to split), so a second chunk in flight is what keeps the
+second core busy: measured on this project's 2-core machine, 1.9-2.3x (BENCHMARKS.md,
+optimisation log).
+
 Results are a function of (configuration, distribution, seed, n) only, never of the chunk
-size, the device count or the number of processes: each scenario's randomness comes from its
-index, and each scenario is computed in a fixed lane of a fixed, index-aligned slice (see
-:meth:`StudyRunner.evaluate`); the merge reads chunks in index order and formats every float
-with ``repr``.
+size, the device count, the number of workers or the number of processes: each scenario's
+randomness comes from its index, and each scenario is computed in a fixed lane of a fixed,
+index-aligned slice (see :meth:`StudyRunner.evaluate`); the merge reads chunks in index order
+and formats every float with ``repr``.
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ import dataclasses
 import json
 import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -34,7 +41,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from . import study
-from ._machine import format_bytes, memory_bytes
+from ._machine import format_bytes, host_cores, memory_bytes
 from ._output import json_safe, write_npz_atomic, write_text_atomic
 from .bounds import bounds_report
 from .builders import build_gains, build_setup
@@ -87,6 +94,7 @@ class MonteCarloSpec(study.ConfiguredSpec):
     keep: int = 4                            # full trajectories kept for the figures
     num_processes: int = 1
     process_id: int = 0
+    workers: int | None = None               # chunks computed at once; None: one per core
     coordinator: str | None = None           # HOST:PORT for jax.distributed.initialize
     wait: float = 3600.0                     # process 0: seconds to wait for the others
 
@@ -110,6 +118,8 @@ class MonteCarloSpec(study.ConfiguredSpec):
         study.check_int(self.process_id, "process_id", minimum=0,
                         maximum=self.num_processes - 1)
         study.check_number(self.wait, "wait", at_least=0)
+        if self.workers is not None:
+            study.check_int(self.workers, "workers", minimum=1)
 
     def resolve(self) -> dict:
         """The study's configuration: the base with its horizon and torque limit."""
@@ -263,8 +273,19 @@ class StudyRunner:
         self.mesh = Mesh(np.array(self.devices), ("batch",))
         self.lanes = lane_count(self.n, max_lanes)
         self.queue_lanes = queue_lanes
+        self.workers = (spec.workers if spec.workers is not None
+                        else max(1, host_cores() // self.n_devices))
         self.already_done = sum(self._chunk_path(c).exists() for c in range(self.n_chunks))
         self._compiled = {}
+        self._compiling = threading.Lock()
+
+    def _cached(self, key, make):
+        """``self._compiled[key]``, made once even when worker threads ask at the same time
+        (two jitted copies of one function would compile twice)."""
+        with self._compiling:
+            if key not in self._compiled:
+                self._compiled[key] = make()
+            return self._compiled[key]
 
     # ------------------------------------------------------------------ evaluation
     def _study_fn(self, save=False, setup=None):
@@ -332,7 +353,7 @@ class StudyRunner:
         slices = list(range(first, last + 1))
         # whole groups of one slice per device (the last group padded with its last slice)
         slices += [last] * (-len(slices) % self.n_devices)
-        fn = self._compiled.setdefault("metrics", self._study_fn())
+        fn = self._cached("metrics", self._study_fn)
         group = self.lanes * self.n_devices
         indices = np.concatenate([slice_indices(w, self.lanes, self.n) for w in slices])
         parts = [self._sharded_call(fn, indices[k:k + group])
@@ -361,10 +382,8 @@ class StudyRunner:
         results are bit-identical for any number of devices."""
         if self.n_devices == 1:
             return fn(self.setup.system, jnp.asarray(indices))
-        if "systems" not in self._compiled:
-            self._compiled["systems"] = [jax.device_put(self.setup.system, d)
-                                         for d in self.devices]
-        systems = self._compiled["systems"]
+        systems = self._cached("systems", lambda: [jax.device_put(self.setup.system, d)
+                                                   for d in self.devices])
         per = len(indices) // self.n_devices
         shares = [jax.device_put(indices[k * per:(k + 1) * per], d)
                   for k, d in enumerate(self.devices)]
@@ -392,15 +411,26 @@ class StudyRunner:
             stale.unlink(missing_ok=True)
         todo = [c for c in self.my_chunks() if not self._chunk_path(c).exists()]
         total = sum(min(self.chunk, self.n - c * self.chunk) for c in todo)
-        done = 0
-        for c in todo:
+
+        def compute(c):
             start, stop = c * self.chunk, min(self.n, (c + 1) * self.chunk)
-            result = self.evaluate(start, stop)
             # atomic: a chunk file is either whole or absent
-            write_npz_atomic(self._chunk_path(c), **result)
-            done += stop - start
-            if progress:
-                progress(done, total, c)
+            write_npz_atomic(self._chunk_path(c), **self.evaluate(start, stop))
+            return stop - start
+
+        # Chunks are independent (each a function of its own indices), so several can be in
+        # flight; results and files are the same for any number of workers.
+        done = 0
+        pool = concurrent.futures.ThreadPoolExecutor(max(1, min(self.workers, len(todo))))
+        try:
+            futures = {pool.submit(compute, c): c for c in todo}
+            for future in concurrent.futures.as_completed(futures):
+                done += future.result()
+                if progress:
+                    progress(done, total, futures[future])
+        finally:
+            # on an error, the chunks not yet started are dropped (those written stay)
+            pool.shutdown(wait=True, cancel_futures=True)
         return len(todo)
 
     def wait_for_all(self, timeout_s: float):
@@ -545,6 +575,7 @@ class StudyRunner:
                  if "inaccurate" in data else self.setup.grid.n_steps)
         write_json(self.out / "run_info.json", {
             "devices": [str(d) for d in self.devices], "processes": self.num_processes,
+            "workers": self.workers,
             "simulation_s_this_process": simulation_s,
             "chunks_computed_this_process": computed_chunks,
             "steps_per_scenario": steps,
@@ -559,7 +590,8 @@ def _progress_printer(runner: StudyRunner, log):
     tty = log is _stderr and sys.stderr.isatty()
     t0 = time.perf_counter()
     log(f"ftsmc montecarlo: {runner.n} scenarios x {runner.t_final:g} s in "
-        f"{runner.n_chunks} chunks of {runner.chunk} on {runner.n_devices} device(s); "
+        f"{runner.n_chunks} chunks of {runner.chunk} on {runner.n_devices} device(s), "
+        f"up to {runner.workers} at a time; "
         f"{runner.already_done} chunks already done")
 
     def progress(done_scenarios, todo_scenarios, chunk_index):

@@ -44,7 +44,8 @@ def _subprocess(args, devices=1, **kw):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("mc") / "one_chunk"
-    assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--out", str(out)]) == 0
+    assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--workers", "1",
+                 "--out", str(out)]) == 0
     return out
 
 
@@ -66,10 +67,14 @@ def test_writes_results_and_figures(reference):
         assert (reference / name).stat().st_size > 1000
 
 
-def test_chunk_size_does_not_change_the_results(reference, tmp_path):
+def test_chunk_size_and_workers_do_not_change_the_results(reference, tmp_path):
+    """Chunks of 5 (five chunks over the one 32-lane slice), three of them computed at once
+    in threads that share one compiled program, against one chunk computed alone."""
     out = tmp_path / "chunks_of_5"
-    assert main([*STUDY, "--chunk", "5", "--keep", "0", "--out", str(out)]) == 0
+    assert main([*STUDY, "--chunk", "5", "--workers", "3", "--keep", "0",
+                 "--out", str(out)]) == 0
     assert len(list((out / "chunks").glob("chunk_*.npz"))) == 5
+    assert json.loads((out / "run_info.json").read_text())["workers"] == 3
     assert _files(out) == _files(reference)
 
 
@@ -128,6 +133,7 @@ def test_two_processes_share_one_study(reference, tmp_path):
     (["--plant-error", "0.5", "0.1"], "--plant-error"),
     (["--e0", "nan"], "--e0"),
     (["--chunk", "0"], "--chunk"),
+    (["--workers", "0"], "--workers"),
     (["--process-id", "2", "--num-processes", "2"], "--process-id"),
 ])
 def test_bad_options_end_with_status_2(bad, where, tmp_path, capsys):

@@ -42,6 +42,9 @@ def add_arguments(p):
                         f"{D['keep']})")
     g.add_argument("--num-processes", type=int, default=D["num_processes"])
     g.add_argument("--process-id", type=int, default=D["process_id"])
+    g.add_argument("--workers", type=int, default=D["workers"],
+                   help="chunks computed at once in this process (default: one per core "
+                        "and device; results do not depend on it)")
     g.add_argument("--coordinator", metavar="HOST:PORT",
                    help="run under jax.distributed.initialize with this coordinator")
     g.add_argument("--wait", type=float, default=D["wait"],
