@@ -108,6 +108,50 @@ def forward(precision, batch, steps, repeats):
                 per_step=step_counts(compiled.as_text(), batch))
 
 
+def forward_on_cores(precision, batch, steps, repeats, workers):
+    """The forward figure with the batch split into ``workers`` shares, each run on its own
+    thread (XLA releases the GIL, so each share gets a core): what a Monte Carlo study does
+    with its chunks (``ftsmc_jax.montecarlo``, ``workers``). XLA spreads one batch's loop
+    over the cores for only part of each step, so this is the machine's rate, where
+    ``forward`` is one program's. Each share runs its own size's program, whose results may
+    differ from one batch's in the last bits (XLA compiles each batch size differently)."""
+    import concurrent.futures
+
+    import jax
+    import numpy as np
+
+    from ftsmc_jax import make_simulator
+
+    _, setup, scenarios, _, _ = _setup(precision, steps, batch)
+    run = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
+    edges = np.linspace(0, batch, min(workers, batch) + 1).astype(int)
+    shares = [jax.tree_util.tree_map(lambda a, lo=lo, hi=hi: a[lo:hi], scenarios)
+              for lo, hi in zip(edges[:-1], edges[1:])]
+    start = time.perf_counter()
+    programs = {}
+    for share in shares:
+        size = jax.tree_util.tree_leaves(share)[0].shape[0]
+        if size not in programs:
+            programs[size] = run.lower(setup.system, share).compile()
+    compile_s = time.perf_counter() - start
+
+    def one(share):
+        size = jax.tree_util.tree_leaves(share)[0].shape[0]
+        return jax.block_until_ready(programs[size](setup.system, share))
+
+    times = []
+    with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
+        for _ in range(repeats):
+            start = time.perf_counter()
+            list(pool.map(one, shares))
+            times.append(time.perf_counter() - start)
+    wall = statistics.median(times)
+    n = setup.grid.n_steps
+    return dict(name="forward_on_cores", batch=batch, steps=n, precision=precision,
+                workers=len(shares), traj_steps_per_s=batch * n / wall, compile_s=compile_s,
+                wall_s=wall)
+
+
 def value_and_grad(precision, batch, steps, repeats, strategy):
     import jax
     import jax.numpy as jnp
@@ -228,6 +272,14 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
                 f"(compile {r['compile_s']:.1f} s; per step {c['fusions']} fusions, "
                 f"{c['dots']} dots, {c['lane_trig']} per-lane libm sin/cos)")
             results.append(r)
+    from ftsmc_jax._machine import host_cores
+
+    ref_batch = 4096 if 4096 in batches else max(batches)
+    if "float64" in precisions:
+        r = forward_on_cores("float64", ref_batch, steps, repeats, host_cores())
+        log(f"forward float64 batch {ref_batch} on {r['workers']} cores (a share per core): "
+            f"{r['traj_steps_per_s']:.3g} traj-steps/s")
+        results.append(r)
     grads = []
     for strategy in ("reverse", "forward"):
         r = value_and_grad("float64", grad_batch, steps, repeats, strategy)
@@ -265,8 +317,8 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
                 return r["traj_steps_per_s"]
         return None
 
-    ref_batch = 4096 if 4096 in batches else max(batches)
     fwd = rate("forward", ref_batch)
+    on_cores = rate("forward_on_cores", ref_batch)
     best = max(grads, key=lambda r: r["traj_steps_per_s"])
     fwd_grad_batch = rate("forward", grad_batch) or fwd
     ratios = {
@@ -285,5 +337,12 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
             (rate("forward", ceiling_batch) or fwd)
             / ceilings["vectorised"]["traj_steps_per_s"]),
     }
+    if on_cores is not None:
+        # the batch split over the cores (one share per core), against the same baselines
+        ratios["forward_on_cores_vs_forward"] = on_cores / fwd
+        ratios["forward_on_cores_vs_numpy_no_chart"] = (
+            on_cores / rate("numpy_vectorised_no_chart"))
+        ratios["forward_on_cores_vs_vectorised_ceiling"] = (
+            on_cores / ceilings["vectorised"]["traj_steps_per_s"])
     return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
             "results": results, "ratios": ratios, "memory": mem}

@@ -50,9 +50,10 @@ def test_bench_json_contract(bench_report):
     names = {r["name"] for r in report["results"]}
     assert {"forward", "value_and_grad", "numpy_vectorised", "python_one_at_a_time",
             "numpy_vectorised_no_chart", "transcendental_ceiling",
-            "vectorised_transcendental_ceiling"} <= names
+            "vectorised_transcendental_ceiling", "forward_on_cores"} <= names
     for ratio in ("forward_vs_transcendental_ceiling", "forward_vs_vectorised_ceiling",
-                  "forward_vs_numpy_no_chart"):
+                  "forward_vs_numpy_no_chart", "forward_on_cores_vs_forward",
+                  "forward_on_cores_vs_numpy_no_chart"):
         assert report["ratios"][ratio] > 0
     forward = next(r for r in report["results"] if r["name"] == "forward")
     assert {"fusions", "dots", "lane_trig", "sincos_passes"} <= set(forward["per_step"])
