@@ -11,11 +11,13 @@ distributions, as in every study (docs/model.md §6).
 """
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 from pathlib import Path
 
 import numpy as np
 
+from ftsmc_jax._machine import host_cores
 from ftsmc_jax._output import write_text_atomic
 from ftsmc_jax.config import to_toml
 from ftsmc_jax.montecarlo import MonteCarloSpec, run_montecarlo
@@ -33,30 +35,40 @@ FIGURES = (("settling time, worst joint (s)", "settling_time", np.max, ("q0.5", 
 STAT_LABELS = {"mean": "mean", "q0.5": "p50", "q0.99": "p99"}
 
 
-def verification_spec(spec, config_path: Path, n: int) -> MonteCarloSpec:
+def verification_spec(spec, config_path: Path, n: int, workers: int | None = None
+                      ) -> MonteCarloSpec:
     """The Monte Carlo study of ``n`` held-out scenarios of the tuning run ``spec`` for the
-    configuration at ``config_path``."""
+    configuration at ``config_path`` (``workers``: its chunks computed at once)."""
     return MonteCarloSpec(n=n, seed=spec.seed + VERIFY_SEED_OFFSET, config=str(config_path),
                           region="ball", e0=spec.e0, de0=spec.de0, force=spec.force,
                           force_amplitude=spec.force_amplitude, plant_error=spec.plant_error,
-                          torque_limit=spec.torque_limit, t_final=spec.t_final, keep=0)
+                          torque_limit=spec.torque_limit, t_final=spec.t_final, keep=0,
+                          workers=workers)
 
 
 def verify(spec, configs: dict, out: Path, n: int, log=None) -> dict:
     """Run the verification study of every ``{name: configuration dict}`` in
     ``out/verify/NAME`` (resumed where a folder holds the same study); returns
-    ``{name: figures}`` (``summarise``)."""
-    results = {}
-    for name, cfg in configs.items():
+    ``{name: figures}`` (``summarise``).
+
+    The studies run at once, on threads that share the cores: each is independent of the
+    others, and a study of one chunk (the default 1024 scenarios) keeps one core busy
+    (ftsmc_jax.montecarlo). Results do not depend on it."""
+    workers = max(1, host_cores() // max(1, len(configs)))
+
+    def one(name, cfg):
         folder = out / "verify" / name
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / "config.toml"
         write_text_atomic(path, to_toml(cfg))
-        if log:
-            log(f"  verification: {n} held-out scenarios, {name} gains")
-        run_montecarlo(verification_spec(spec, path, n), folder, log=None)
-        results[name] = summarise(folder / "scenarios.csv")
-    return results
+        run_montecarlo(verification_spec(spec, path, n, workers), folder, log=None)
+        return summarise(folder / "scenarios.csv")
+
+    if log:
+        log(f"  verification: {n} held-out scenarios each, {', '.join(configs)} gains")
+    with concurrent.futures.ThreadPoolExecutor(max(1, min(len(configs), host_cores()))) as pool:
+        futures = {name: pool.submit(one, name, cfg) for name, cfg in configs.items()}
+        return {name: future.result() for name, future in futures.items()}
 
 
 def _columns(path: Path):
