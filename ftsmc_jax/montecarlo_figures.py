@@ -11,6 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .plots import FIGURES_LOCK  # noqa: E402
+
 PANELS = (("settling_time", "settling time (s)", False),
           ("steady_state_error", "steady-state error (rad)", True),
           ("peak_torque", "peak |torque| (N m)", True))
@@ -95,9 +97,10 @@ def trajectories_figure(path, kept):
 def write_figures(out: Path, data, summary, kept, failed) -> list[str]:
     ok = ~data["diverged"].astype(bool)
     names = ["distributions.png", "settling_vs_e0.png"]
-    distributions_figure(out / names[0], data, ok)
-    settling_figure(out / names[1], data, summary, ok, failed)
-    if kept is not None:
-        trajectories_figure(out / "trajectories.png", kept)
-        names.append("trajectories.png")
+    with FIGURES_LOCK:   # studies may run at once on threads (tuning/verify.py)
+        distributions_figure(out / names[0], data, ok)
+        settling_figure(out / names[1], data, summary, ok, failed)
+        if kept is not None:
+            trajectories_figure(out / "trajectories.png", kept)
+            names.append("trajectories.png")
     return names

@@ -4,6 +4,7 @@ Matplotlib with the Agg backend (no display needed); every axis is labelled with
 """
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +12,12 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+#: held while a figure is drawn and written by code that may run on several threads (the
+#: tuner's verification studies run at once): matplotlib's state (pyplot, the mathtext
+#: parser) is not thread-safe (measured: two studies writing their figures at once failed in
+#: the mathtext parser, now and then)
+FIGURES_LOCK = threading.Lock()
 
 
 def _zoom_inset(ax, t, ys, styles, t_zoom):

@@ -322,3 +322,32 @@ def test_stalled_scenarios_are_recomputed_by_the_stiff_pair_for_any_chunking(tmp
     assert not data["inaccurate"].any() and not data["stalled"].any()
     assert np.all(np.isfinite(data["ise"]))
     assert texts[0] == texts[1]
+
+
+def test_studies_on_threads_write_their_figures_safely(reference, tmp_path):
+    """Matplotlib is not thread-safe, and the tuner's verification studies run at once:
+    figures drawn on two threads at the same time come out whole (without the figure lock
+    this failed in matplotlib's mathtext parser)."""
+    import concurrent.futures
+
+    from ftsmc_jax.montecarlo_figures import write_figures
+    chunk = np.load(next((reference / "chunks").glob("chunk_*.npz")))
+    # the study's scenarios 40 times over, the log-scaled panels spread over six decades (so
+    # that every axis draws its tick labels through mathtext)
+    data = {k: np.concatenate([chunk[k]] * 40) for k in chunk}
+    spread = 10.0 ** np.random.default_rng(0).uniform(-3, 3, data["peak_torque"].shape)
+    for key in ("steady_state_error", "peak_torque"):
+        data[key] = data[key] * spread
+    summary = json.loads((reference / "summary.json").read_text())
+    failed = np.zeros(len(data["index"]), bool)
+
+    def draw(k):
+        out = tmp_path / str(k)
+        out.mkdir()
+        for _ in range(6):
+            names = write_figures(out, data, summary, None, failed)
+        return [(out / name).stat().st_size for name in names]
+
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        sizes = list(pool.map(draw, range(2)))
+    assert all(s > 1000 for sizes_k in sizes for s in sizes_k)
