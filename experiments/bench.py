@@ -128,27 +128,23 @@ def forward_on_cores(precision, batch, steps, repeats, workers):
     shares = [jax.tree_util.tree_map(lambda a, lo=lo, hi=hi: a[lo:hi], scenarios)
               for lo, hi in zip(edges[:-1], edges[1:])]
     start = time.perf_counter()
-    programs = {}
-    for share in shares:
-        size = jax.tree_util.tree_leaves(share)[0].shape[0]
+    programs = {}   # one per share size (the shares differ by one where batch is uneven)
+    for share, size in zip(shares, np.diff(edges)):
         if size not in programs:
             programs[size] = run.lower(setup.system, share).compile()
     compile_s = time.perf_counter() - start
-
-    def one(share):
-        size = jax.tree_util.tree_leaves(share)[0].shape[0]
-        return jax.block_until_ready(programs[size](setup.system, share))
+    calls = [(programs[size], share) for share, size in zip(shares, np.diff(edges))]
 
     times = []
-    with concurrent.futures.ThreadPoolExecutor(len(shares)) as pool:
+    with concurrent.futures.ThreadPoolExecutor(len(calls)) as pool:
         for _ in range(repeats):
             start = time.perf_counter()
-            list(pool.map(one, shares))
+            list(pool.map(lambda c: jax.block_until_ready(c[0](setup.system, c[1])), calls))
             times.append(time.perf_counter() - start)
     wall = statistics.median(times)
     n = setup.grid.n_steps
     return dict(name="forward_on_cores", batch=batch, steps=n, precision=precision,
-                workers=len(shares), traj_steps_per_s=batch * n / wall, compile_s=compile_s,
+                workers=len(calls), traj_steps_per_s=batch * n / wall, compile_s=compile_s,
                 wall_s=wall)
 
 
