@@ -13,8 +13,11 @@ retried from the same state with a smaller step. An accepted step across a kink 
 zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
 Hoelder-continuous, and with a torque limit a joint's commanded torque reaching it:
 ``loop_kinks``) is retried as a step that ends at the kink: the error estimate is not to be
-trusted across it (``_KINK_MARGIN``). Next to a kink it is too small as well, so the error
-norm of a step that ends at, starts from or crosses one is scaled up (``_KINK_SAFETY``).
+trusted across it (``_KINK_MARGIN``). The step that ends at a kink and the one that starts
+from it are graded (``ftsmc_jax.time_warp``): taken in a warped time whose rate vanishes at the
+kink, where the pair's estimate is sound again. Next to a kink the estimate of an ungraded
+step is too small, so the error norm of such a step (ending just short of one, starting just
+past it, or crossing one near an end) is scaled up (``_KINK_SAFETY``).
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
 in every stage, chart controllers are stepped in the surface chart, and the metrics are
@@ -67,6 +70,7 @@ from .embedded_pairs import DOPRI5, PAIRS, EmbeddedPair
 from .metrics import (MetricConfig, metrics_finalize, metrics_init, metrics_update_interval)
 from .rollout import Rollout, Trajectory
 from .surface_chart import enter_chart, run_chart
+from .time_warp import TimeWarp, hermite
 
 @dataclasses.dataclass(frozen=True)
 class Tolerances:
@@ -113,7 +117,9 @@ class _Carry(NamedTuple):
     """The loop's state between attempts: time, state (in the chart under FSAL), the first
     stage and signals at it (FSAL), the proposed step, the last accepted error norm (PI),
     metric accumulator, statistics, the sample slot or buffer, the index of the next sample,
-    attempts so far, the pace check's mark (t, attempts), halted."""
+    attempts so far, the pace check's mark (t, attempts), halted; whether the next attempt
+    starts from a kink (the last accepted step ended at one) and whether it is a step sent
+    back to end at one (``ftsmc_jax.time_warp``)."""
 
     t: jax.Array
     y: object
@@ -128,6 +134,8 @@ class _Carry(NamedTuple):
     tries: jax.Array
     mark: tuple
     halted: jax.Array
+    from_kink: jax.Array
+    to_kink: jax.Array
 
 
 def error_norm(error, y0, y1, tol: Tolerances):
@@ -168,8 +176,9 @@ _PACE_GRACE = 10
 #: error control). A kink within the margin moves the error by
 #: about margin^(1 + a) of a straddling step's (the margin is a choice, not tuned).
 _KINK_MARGIN = 0.05
-#: ... and the error norm of a step next to a kink (one that crosses it inside the margin, or
-#: ends or starts within the margin of it) is taken this many times larger. Why: on either
+#: ... and the error norm of an ungraded step next to a kink (one that crosses it inside the
+#: margin, or ends or starts within the margin of it) is taken this many times larger. (The
+#: steps measured below, which end at and start from a kink, are graded now.) Why: on either
 #: side of a kink the solution's rate behaves like |t - t_k|^a (a = a2 for S, a1 for e), and
 #: the pair's two solutions, built from the same stages, miss it alike, so their difference
 #: underestimates the error. Measured (case 03 of the accuracy cases at rtol 1e-10, the S2
@@ -190,6 +199,13 @@ _KINK_MARGIN = 0.05
 #: is within 3.7e-11 rad of DOP853 and Radau over 2 s (BENCHMARKS.md, "Steps forced at the
 #: floor").
 _KINK_SAFETY = 30.0
+#: ... on a graded step (one that starts from or ends at a landed kink, ftsmc_jax.time_warp)
+#: the estimate is sound (closed forms in time_warp's docstring) and the factor is this
+#: instead; and such a step is sent back to land on a kink it crosses unless the kink is
+#: within this fraction of either end, since a kink that the landing's linear interpolation
+#: just missed would otherwise sit inside the warped step, where the warp does not help.
+_GRADED_KINK_SAFETY = 1.0
+_GRADED_KINK_MARGIN = 1e-3
 
 
 #: the step floor is at least this many units in the last place of t: a shorter step does not
@@ -303,13 +319,14 @@ def adaptive_loop(t_final: float, save_every: float,
         elif save:
             samples0 = out0            # the slot of the sample being waited for
         # without FSAL the carried first stage is unused (recomputed in each attempt's chart)
+        no = jnp.asarray(False)
         return _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
                       jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), jnp.asarray(False))
+                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), no, no, no)
 
     def attempt(system: System, scenario: Scenario, carry: _Carry, decision=None):
         (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
-         mark, halted) = carry
+         mark, halted, from_kink, to_kink) = carry
         dtype = t.dtype
         t_end = jnp.asarray(t_final, dtype)
         h = jnp.minimum(jnp.minimum(h_prop, jnp.asarray(save_every, dtype)), t_end - t)
@@ -321,7 +338,14 @@ def adaptive_loop(t_final: float, save_every: float,
         else:
             rhs, y, leave = enter_chart(system, scenario, t, y_c)
             k1, out_start = rhs(t, y)
-        step = method.step(rhs, t, y, h, k1)
+        # graded steps at the kinks the loop lands on (time_warp)
+        graded = land_on_kinks and method.warpable
+        warp = None
+        if graded:
+            warp = TimeWarp.of(from_kink, to_kink, dtype)
+            step = method.step(rhs, t, y, h, k1, warp)
+        else:
+            step = method.step(rhs, t, y, h, k1)
         y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
         kinks0 = loop_kinks(system, out_start)
@@ -334,13 +358,19 @@ def adaptive_loop(t_final: float, save_every: float,
             # the estimate next to a kink is too small (_KINK_SAFETY); a step at the floor,
             # which is taken whatever its norm, is judged by the estimate alone
             near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
-            norm = norm * jnp.where(near & ~at_floor, _KINK_SAFETY, 1.0)
+            safety = _KINK_SAFETY
+            if graded:
+                safety = jnp.where(from_kink | to_kink, _GRADED_KINK_SAFETY, _KINK_SAFETY)
+            norm = norm * jnp.where(near & ~at_floor, safety, 1.0)
         finite = jnp.isfinite(norm)
         accept = (finite & (norm <= 1.0)) | at_floor
         # a kink of the loop inside the step (_KINK_MARGIN): retry with the step ending at it;
         # a decision like the step size, so held constant under differentiation
         theta = jax.lax.stop_gradient(kink_fraction(kinks0, kinks1))
-        land = (accept & (theta > _KINK_MARGIN) & (theta < 1 - _KINK_MARGIN) & ~at_floor
+        margin = _KINK_MARGIN
+        if graded:
+            margin = jnp.where(from_kink | to_kink, _GRADED_KINK_MARGIN, _KINK_MARGIN)
+        land = (accept & (theta > margin) & (theta < 1 - margin) & ~at_floor
                 & land_on_kinks)
         accept = accept & ~land
         if decision is not None:
@@ -370,8 +400,13 @@ def adaptive_loop(t_final: float, save_every: float,
             # at most one sample per accepted step (h <= save_every), from its dense output
             ts = k_next.astype(dtype) * save_every
             write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
-            out_s = rhs(ts, method.dense(y, y1, step.dense, h,
-                                         jnp.clip((ts - t) / h, 0.0, 1.0)))[1]
+            theta_s = jnp.clip((ts - t) / h, 0.0, 1.0)
+            y_s = method.dense(y, y1, step.dense, h, theta_s)
+            if warp is not None:
+                # a graded step's sample from the Hermite interpolant in t (time_warp)
+                y_s = tree_select(warp.start | warp.end,
+                                  hermite(y, y1, k1, step.k_end, h, theta_s), y_s)
+            out_s = rhs(ts, y_s)[1]
             if buffered:
                 # one entry of the buffer is written (not a select over all of it)
                 idx = jnp.minimum(k_next, n_samples - 1)
@@ -403,7 +438,11 @@ def adaptive_loop(t_final: float, save_every: float,
                            jnp.where(active, h_next, h_prop),
                            jnp.where(take, jnp.maximum(safe_norm, 1e-4), norm_prev),
                            tree_select(take, new_acc, acc), stats_out, new_samples, new_k,
-                           tries1, mark, halted | stall)
+                           tries1, mark, halted | stall,
+                           # the next attempt: from a kink after an accepted landing (and
+                           # still from it after a rejection), to a kink after a landing
+                           jnp.where(take, to_kink, from_kink) if graded else from_kink,
+                           (active & land) if graded else to_kink)
         return carry_out, (h, accept)
 
     def going(c: _Carry):

@@ -3,6 +3,7 @@
 A method is an :class:`EmbeddedPair`::
 
     step(rhs, t, y, h, k1) -> PairStep(y1, error, k_end, out_end, dense)
+    step(rhs, t, y, h, k1, warp)     (``warpable`` pairs: a graded step, ftsmc_jax.time_warp)
     dense(y0, y1, dense, h, theta) -> y at t0 + theta h
 
 * ``rhs(t, y) -> (dy, aux)``: the loop (in whatever coordinates the adaptive loop steps in),
@@ -50,6 +51,10 @@ class EmbeddedPair(NamedTuple):
     error_order: int
     step: Callable
     dense: Callable
+    #: whether ``step`` takes a ``warp`` (``ftsmc_jax.time_warp``): graded steps at kinks,
+    #: for the explicit pairs (a Rosenbrock method's linear solve needs the Jacobian in the
+    #: step's own time, whose rate the warp sends to zero at a kink)
+    warpable: bool = False
 
 
 def _axpy(base, terms):
@@ -84,23 +89,36 @@ _D = (-12715105075 / 11282082432, 0.0, 87487479700 / 32700410799,
       69997945 / 29380423)
 
 
-def dopri5_step(rhs, t, y, h, k1) -> PairStep:
+def dopri5_step(rhs, t, y, h, k1, warp=None) -> PairStep:
     """One Dormand–Prince step from ``(t, y)`` with first stage ``k1 = rhs(t, y)[0]``; its
-    ``dense`` is the seven stages."""
-    ks = [k1]
-    y1 = out1 = None
+    ``dense`` is the seven stages. With a ``warp`` (``ftsmc_jax.time_warp.TimeWarp``) the step
+    is taken in ``u`` in [0, 1], at the time ``t + h P(u)``: stage ``i`` at ``t + h P(c_i)``, its
+    derivative weighted by ``P'(c_i)`` (``dense`` then holds the weighted stages, in ``u``);
+    ``k_end`` stays ``rhs(t + h, y1)[0]``, the next step's first stage."""
+    def weigh(u, k):
+        if warp is None:
+            return k
+        rate = warp.rate(u)
+        return jax.tree_util.tree_map(lambda v: rate * v, k)
+
+    def place(u):
+        return u if warp is None else warp.at(u)
+
+    ks = [weigh(0.0, k1)]
+    y1 = out1 = k_end = None
     for i in range(1, 7):
         yi = _axpy(y, [(h * a, ks[j]) for j, a in enumerate(_A[i]) if a != 0.0])
-        ki, out = rhs(t + _C[i] * h, yi)
-        ks.append(ki)
+        ki, out = rhs(t + place(_C[i]) * h, yi)
+        ks.append(weigh(_C[i], ki))
         if i == 6:
-            y1, out1 = yi, out
+            y1, out1, k_end = yi, out, ki
     error = _axpy(_zeros_like(y), [(h * e, ks[j]) for j, e in enumerate(_E) if e != 0.0])
-    return PairStep(y1, error, ks[6], out1, ks)
+    return PairStep(y1, error, k_end, out1, ks)
 
 
 def dopri5_dense(y0, y1, ks, h, theta):
-    """The 4th-order interpolant of a Dormand–Prince step at ``t0 + theta h``."""
+    """The 4th-order interpolant of a Dormand–Prince step at ``t0 + theta h`` (of a warped
+    step: at ``u = theta``, with ``dense`` its weighted stages)."""
     d = _axpy(_zeros_like(y0), [(h * c, ks[j]) for j, c in enumerate(_D) if c != 0.0])
 
     def one(a, b, k1, k7, dd):
@@ -111,7 +129,7 @@ def dopri5_dense(y0, y1, ks, h, theta):
     return jax.tree_util.tree_map(one, y0, y1, ks[0], ks[6], d)
 
 
-DOPRI5 = EmbeddedPair("dopri5", 5, dopri5_step, dopri5_dense)
+DOPRI5 = EmbeddedPair("dopri5", 5, dopri5_step, dopri5_dense, warpable=True)
 
 
 # ------------------------------------------------------------------------------ RODAS

@@ -177,42 +177,57 @@ ROUNDING_FLOOR = 1e-11
 
 @pytest.mark.slow
 @pytest.mark.reference
-@pytest.mark.xfail(strict=True, reason="not met on one torque-limited case (23: 4.4x, 4 % "
-                   "short with its gap allowed), whose error at the default is made at an S2 "
-                   "crossing with neither torque clipped; with steps landed on the torque "
-                   "limit's corners every other judged case falls >= 5x (BENCHMARKS.md, "
-                   "'Steps landed on the torque limit's corners')")
 def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     """Work-precision: from 10x the default rtol to the default, the error falls >= 5x on
     every judged case that is not flagged and not already at the rounding floor (so that the
     default sits where the error still follows the tolerance). The errors are measured
     against a reference that is itself uncertain by about its two methods' disagreement
-    (``gap``): a case where a 5x cut would be below the gap cannot show one and is not
-    judged, and the default's error may exceed a fifth of the looser one by the gap.
+    (``gap``): a case where a 5x cut would be below the gap cannot show one there, and the
+    default's error may exceed a fifth of the looser one by the gap. Such a case is judged
+    one decade looser instead (100x to 10x the default), where its errors are larger; only
+    a case that cannot show a 5x cut there either is left unjudged (a third of them may be).
     Below the default the sensitive case's error is ~1e-8 and no longer falls steadily: the
     rounding of 2 s of steps, amplified ~1e4 as the loop's own truncation error is (its value
     changes with a lane's position in a batch)."""
     from ftsmc_jax.schema import DEFAULT_RTOL
 
     cases = all_cases()
-    rtol = DEFAULT_RTOL["float64"] * 10
-    loose = _errors(cases, extra=[f"simulation.rtol={rtol:g}"])
-    default = _default_errors()
+    rtol = DEFAULT_RTOL["float64"]
+    runs = {rtol: _default_errors()}
     gaps = _gaps()
-    _show(f"rtol {rtol:g}", loose)
-    slow, unseen = {}, []
-    for name, (e, flagged) in default.items():
-        e_loose, flagged_loose = loose[name]
+
+    def errors_at(r):
+        if r not in runs:
+            runs[r] = _errors(cases, extra=[f"simulation.rtol={r:g}"])
+            _show(f"rtol {r:g}", runs[r])
+        return runs[r]
+
+    def verdict(name, tight):
+        """From rtol ``10 tight`` to ``tight``: True or False; None where a 5x cut would be
+        below the gap; "skip" where a run is flagged, or at the rounding floor."""
+        (e, flagged), (e_loose, flagged_loose) = errors_at(tight)[name], errors_at(10 * tight)[name]
         if e is None or flagged or flagged_loose or e_loose <= ROUNDING_FLOOR:
-            continue
+            return "skip"
         gap = gaps[name][2]
         if e_loose / 5 <= gap:
-            unseen.append(name)
-        elif not e <= e_loose / 5 + gap:
-            slow[name] = (e_loose, e, gap)
-    print(f"\na 5x cut below the references' disagreement (not judged): {unseen}")
+            return None
+        return e <= e_loose / 5 + gap
+
+    slow, unseen, looser = {}, [], []
+    for case in cases:
+        name = case.name
+        v = verdict(name, rtol)
+        if v is None:
+            looser.append(name)
+            v = verdict(name, 10 * rtol)
+            if v is None or v == "skip":
+                unseen.append(name)
+        if v is False:
+            slow[name] = [runs[r][name][0] for r in sorted(runs, reverse=True)]
+    print(f"\njudged from {100 * rtol:g} to {10 * rtol:g} (a 5x cut below the references' "
+          f"disagreement at the default): {looser}; not judged: {unseen}")
     assert len(unseen) <= len(cases) * (1 - JUDGED_SHARE), f"too few judged: {unseen}"
-    assert not slow, f"10x tighter rtol cut the error less than 5x (loose, default, gap): {slow}"
+    assert not slow, f"10x tighter rtol cut the error less than 5x (errors, loosest first): {slow}"
 
 
 # ------------------------------------------------------------ torque limit, fixed-step RK4
