@@ -205,7 +205,8 @@ def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     def verdict(name, tight):
         """From rtol ``10 tight`` to ``tight``: True or False; None where a 5x cut would be
         below the gap; "skip" where a run is flagged, or at the rounding floor."""
-        (e, flagged), (e_loose, flagged_loose) = errors_at(tight)[name], errors_at(10 * tight)[name]
+        e, flagged = errors_at(tight)[name]
+        e_loose, flagged_loose = errors_at(10 * tight)[name]
         if e is None or flagged or flagged_loose or e_loose <= ROUNDING_FLOOR:
             return "skip"
         gap = gaps[name][2]
