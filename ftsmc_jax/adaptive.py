@@ -338,8 +338,10 @@ def adaptive_loop(t_final: float, save_every: float,
         else:
             rhs, y, leave = enter_chart(system, scenario, t, y_c)
             k1, out_start = rhs(t, y)
-        # graded steps at the kinks the loop lands on (time_warp)
-        graded = land_on_kinks and method.warpable
+        # graded steps at the kinks the loop lands on (time_warp), for the laws that ask for
+        # them (Controller.grades_kinks): with them, the pace check halted the comparison law
+        # [15] with K = 100 on the paper's 40 s (`reproduce`; not analysed further)
+        graded = land_on_kinks and method.warpable and system.controller.grades_kinks
         warp = None
         if graded:
             warp = TimeWarp.of(from_kink, to_kink, dtype)

@@ -16,8 +16,10 @@ vmapped and differentiated; modes are static) with:
   ``chart_potential`` ``b``; the rollout then integrates in the surface chart that cancels it
   exactly, docs/model.md §6), ``obeys_reaching_law`` (on the ideal plant its ``S`` obeys the
   paper's reaching law (9) exactly: the fixed-time study compares reaching times with the exact
-  integral of (9)) and ``has_fixed_time_gains`` (it holds the ``Gains`` of (8)-(9) as
-  ``gains``, which the tuner tunes and the bounds (14), (19), (27) are about).
+  integral of (9)), ``has_fixed_time_gains`` (it holds the ``Gains`` of (8)-(9) as
+  ``gains``, which the tuner tunes and the bounds (14), (19), (27) are about) and
+  ``grades_kinks`` (error control takes the steps at its kinks graded,
+  ``ftsmc_jax.time_warp``: measured to help where the kinks are the Hoelder points of (8)-(9)).
 
 The controller is evaluated inside every integrator stage, so the loop is one ODE.
 Adding a controller: one module with its class, its ``build(cfg, dtype)`` and its config
@@ -77,6 +79,7 @@ class Controller:
     uses_surface_chart: ClassVar[bool] = False
     obeys_reaching_law: ClassVar[bool] = False
     has_fixed_time_gains: ClassVar[bool] = False
+    grades_kinks: ClassVar[bool] = False
 
     def init_state(self, q0, dq0):
         """The controller's own state at t = 0: none by default."""

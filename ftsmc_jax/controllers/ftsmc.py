@@ -50,6 +50,9 @@ class FTSMC(Controller):
     uses_surface_chart: ClassVar[bool] = True
     obeys_reaching_law: ClassVar[bool] = True
     has_fixed_time_gains: ClassVar[bool] = True
+    # graded steps at S = 0 and e = 0 make the error there follow the tolerance
+    # (docs/model.md §6, "Graded steps at kinks")
+    grades_kinks: ClassVar[bool] = True
 
     gains: Gains
 
