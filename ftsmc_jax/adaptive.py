@@ -362,7 +362,7 @@ def adaptive_loop(t_final: float, save_every: float,
             near = jax.lax.stop_gradient(kink_adjacent(kinks0, kinks1, _KINK_MARGIN))
             safety = _KINK_SAFETY
             if graded:
-                safety = jnp.where(from_kink | to_kink, _GRADED_KINK_SAFETY, _KINK_SAFETY)
+                safety = jnp.where(warp.graded, _GRADED_KINK_SAFETY, _KINK_SAFETY)
             norm = norm * jnp.where(near & ~at_floor, safety, 1.0)
         finite = jnp.isfinite(norm)
         accept = (finite & (norm <= 1.0)) | at_floor
@@ -371,7 +371,7 @@ def adaptive_loop(t_final: float, save_every: float,
         theta = jax.lax.stop_gradient(kink_fraction(kinks0, kinks1))
         margin = _KINK_MARGIN
         if graded:
-            margin = jnp.where(from_kink | to_kink, _GRADED_KINK_MARGIN, _KINK_MARGIN)
+            margin = jnp.where(warp.graded, _GRADED_KINK_MARGIN, _KINK_MARGIN)
         land = (accept & (theta > margin) & (theta < 1 - margin) & ~at_floor
                 & land_on_kinks)
         accept = accept & ~land
@@ -406,7 +406,7 @@ def adaptive_loop(t_final: float, save_every: float,
             y_s = method.dense(y, y1, step.dense, h, theta_s)
             if warp is not None:
                 # a graded step's sample from the Hermite interpolant in t (time_warp)
-                y_s = tree_select(warp.start | warp.end,
+                y_s = tree_select(warp.graded,
                                   hermite(y, y1, k1, step.k_end, h, theta_s), y_s)
             out_s = rhs(ts, y_s)[1]
             if buffered:

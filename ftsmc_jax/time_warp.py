@@ -59,6 +59,11 @@ class TimeWarp(NamedTuple):
         c = jnp.where(both, -2 * one, zero)
         return TimeWarp(a, b, c, start, end)
 
+    @property
+    def graded(self):
+        """Whether the step is graded (starts from or ends at a kink)."""
+        return self.start | self.end
+
     def at(self, u):
         """``P(u)``: the stage's place in the step as a fraction of ``h``."""
         return u * (self.a + u * (self.b + u * self.c))
