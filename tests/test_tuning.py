@@ -275,6 +275,16 @@ def test_manifest_keeps_the_keys_runs_were_resumed_with(tmp_path, capsys):
     assert sorted(p.name for p in old_run.iterdir()) == ["checkpoint.npz", MANIFEST]
     assert json.loads((old_run / MANIFEST).read_text()) == first
 
+    # a tail-risk run written before tail screening (which it did not use) is refused too
+    cvar = dataclasses.replace(TUNE_RUN, risk="cvar:0.9")
+    now = manifest(cvar, resolved_config(cvar))
+    assert now["tail_screen"] is True
+    before = {k: v for k, v in now.items() if k != "tail_screen"}
+    (old_run / MANIFEST).write_text(json.dumps(before))
+    assert main([*TUNE, "--risk", "cvar:0.9", "--out", str(old_run), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "'tail_screen'" in err[0]
+
 
 @pytest.mark.slow
 def test_tuner_gradient_matches_central_differences(tuned):
@@ -379,3 +389,31 @@ def test_a_diverged_training_step_returns_to_the_best_gains_with_half_the_step(t
     half = leaves(state["u"]) - leaves(calls[3])
     np.testing.assert_allclose(full, -TUNE_RUN.lr, rtol=1e-6)
     np.testing.assert_allclose(half, -TUNE_RUN.lr / 2, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_tail_screening_gives_the_gradient_of_the_risk_of_the_whole_draw():
+    """With ``--risk cvar:A`` a step draws ``batch / (1 - A)`` scenarios, ranks them by a
+    forward pass and differentiates through the ``batch`` worst only. Its value and gradient
+    must be those of the sort-based CVaR of the whole draw (tuning/risk.py), which fails if the
+    ranking picked other scenarios, weighted them otherwise, or lost the parametrization."""
+    import dataclasses
+
+    from ftsmc_tuning.objective import make_cost, surrogate_setup
+    from ftsmc_tuning.study import build_tuner, resolved_config
+
+    spec = dataclasses.replace(TUNE_RUN, risk="cvar:0.75")     # draw 8, tail mass 2
+    tuner, _ = build_tuner(spec, resolved_config(spec))
+    assert tuner.screen == 8 and tuner.validation_batches == 2 * 4
+    u0 = jax.tree_util.tree_map(lambda a: a + 0.1, tuner.param.raw(tuner.setup.system.gains))
+    draw = tuner.train_batch(0)
+    costs = np.asarray(tuner.screen_costs(u0, draw))
+    assert set(np.argsort(-costs)[:2]) != {0, 1}      # the tail is not the draw's first batch
+    whole = make_cost(surrogate_setup(tuner.setup), tuner.opts.weights,
+                      limit_weight=tuner.limit_weight, risk=tuner.opts.risk)
+    ref_value, ref_grad = jax.value_and_grad(lambda u: whole(tuner.gains(u), draw))(u0)
+    value, grad = tuner.step_value_and_grad(u0, 0)
+    assert float(value) == pytest.approx(float(ref_value), rel=1e-12)
+    got, ref = (np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])
+                for t in (grad, ref_grad))
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))

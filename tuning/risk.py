@@ -9,8 +9,12 @@ boundary scenario in part, and ``a -> 0`` is the mean, ``m <= 1`` the maximum. A
 differentiable almost everywhere (the gradient flows to the tail scenarios, weighted), which
 is what the gradient method needs; at ties any order gives the same value.
 
-With the default 8 scenarios per batch, cvar:0.9 is the batch's worst scenario; use larger
-batches for a smoother tail estimate.
+Tail screening. The sort-based gradient is zero for every scenario outside the tail, so the
+tuner draws ``screen_size(batch)`` scenarios per step (``batch / (1 - a)``: 80 for cvar:0.9 at
+the default batch of 8), ranks them by a forward pass, and differentiates only through the
+``batch`` worst (tuning/tuner.py). That is the gradient of CVaR over all the drawn scenarios,
+exactly (almost everywhere), at the reverse-pass cost of ``batch``: without it, cvar:0.9 on a
+batch of 8 is the batch's worst scenario, an estimate too noisy to tune by (BENCHMARKS.md).
 """
 from __future__ import annotations
 
@@ -37,6 +41,20 @@ class Risk:
         ordered = -jnp.sort(-costs, axis=-1)
         w = _tail_weights(costs.shape[-1], self.level)
         return jnp.sum(ordered * jnp.asarray(w, costs.dtype), axis=-1) / w.sum()
+
+    def screen_size(self, batch: int) -> int:
+        """Scenarios to draw so that the tail holds ``batch`` of them: ``floor(batch / (1 -
+        a))`` for CVaR_a (never fewer than ``batch``), ``batch`` for the mean. Rounded down so
+        that the tail mass ``(1 - a) n`` never exceeds ``batch`` (its weights fit in the
+        ``batch`` scenarios differentiated)."""
+        if self.level is None:
+            return batch
+        return max(batch, int(np.floor(batch / (1.0 - self.level) + 1e-9)))
+
+    def tail_weights(self, n: int) -> np.ndarray:
+        """The weight of the i-th largest of ``n`` costs (they sum to the tail mass); ones
+        for the mean."""
+        return np.ones(n) if self.level is None else _tail_weights(n, self.level)
 
     def of_values(self, costs) -> float:
         """The same in NumPy, for reported costs (float64 whatever the loop's precision)."""

@@ -53,7 +53,7 @@ BASELINES = ("cma_es", "random_search")
 #: fields added after the first version: left out of the manifest at their defaults, so that
 #: runs written before them still resume
 LATER_FIELDS = {"risk": "mean", "baselines": BASELINES, "verify": 1024,
-                "baseline_seconds": None}
+                "baseline_seconds": None, "tail_screen": True}
 #: points of each method's held-out cost-against-time curve (each costs one held-out
 #: evaluation, outside the methods' budgets)
 CURVE_POINTS = 5
@@ -90,6 +90,7 @@ class TuneSpec(study.ConfiguredSpec):
     baselines: tuple[str, ...] = BASELINES  # gradient-free methods run at equal wall time
     verify: int = 1024                      # held-out Monte Carlo scenarios; 0: none
     baseline_seconds: float | None = None   # s per baseline; None: the gradient run's time
+    tail_screen: bool = True                # with a tail risk, rank a larger draw (risk.py)
 
     def check(self) -> None:
         """Raise ConfigError (one line naming the option) for the first invalid field."""
@@ -117,6 +118,8 @@ class TuneSpec(study.ConfiguredSpec):
         for name in self.baselines:
             study.check_choice(name, "baselines", BASELINES, "baseline")
         study.check_int(self.verify, "verify", minimum=0)
+        if not isinstance(self.tail_screen, bool):
+            study.fail("tail_screen", f"expected true or false, got {self.tail_screen!r}")
         if self.baseline_seconds is not None:
             study.check_number(self.baseline_seconds, "baseline_seconds", above=0)
 
@@ -152,7 +155,10 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
     last: a resume that changed ``--t-final`` is refused naming ``t_final``, not the
     configuration it also changed."""
     plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")
-             and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k]))}
+             and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k])
+                      # a tail-risk run written before tail screening did not screen:
+                      # refused, naming tail_screen, rather than resumed with other steps
+                      and not (k == "tail_screen" and spec.risk != "mean"))}
     return study.as_plain({**plain, "command": "tune", "parametrization": PARAMETRIZATION,
                            "config": cfg})
 
@@ -174,7 +180,7 @@ def build_tuner(spec: TuneSpec, cfg: dict):
                         fresh_batches=not spec.fixed_batch, val_every=spec.val_every,
                         patience=spec.patience, limit_weight=spec.limit_weight,
                         weights=CostWeights(spec.effort_weight, spec.variation_weight),
-                        risk=parse_risk(spec.risk))
+                        risk=parse_risk(spec.risk), tail_screen=spec.tail_screen)
     return Tuner(setup, dist, opts), budget
 
 
@@ -258,6 +264,8 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     others = {name: searches[name].gains for name in searches if name != "gradient"}
     report = {
         "budget": budget, "bound_kind": spec.bound, "risk": tuner.opts.risk.name,
+        # a training draw: the batch, or with tail screening the scenarios ranked per step
+        "scenarios_per_evaluation": tuner.screen,
         "limit_weight": tuner.limit_weight,
         "held_out_cost": test, "train_cost_first_batch": train,
         "held_out_improvement": test["initial"] / test["tuned"],
@@ -366,8 +374,12 @@ def report_markdown(spec: TuneSpec, report: dict) -> str:
         lines.append(f"| {name.replace('_', ' ')} | {m['held_out_cost']:.4g} | "
                      f"{test['initial'] / m['held_out_cost']:.2f}x | {m['evaluations']} | "
                      f"{m['wall_time_s']:.0f} | {m['trajectory_seconds']:.3g} |")
-    lines += ["", "An evaluation is one batch of scenarios (a gradient step evaluates its batch"
-              " and differentiates through it). Figure: cost_vs_time.png.", ""]
+    drawn = report["scenarios_per_evaluation"]
+    lines += ["", ("An evaluation is one batch of scenarios (a gradient step evaluates its batch"
+                   " and differentiates through it)." if drawn == spec.batch else
+                   f"An evaluation is one draw of {drawn} scenarios (tail screening: a gradient"
+                   f" step ranks them by a forward pass and differentiates through the "
+                   f"{spec.batch} worst).") + " Figure: cost_vs_time.png.", ""]
     if report["verification"]:
         v = report["verification"]
         lines += [f"## Monte Carlo verification ({v['initial']['n']} held-out scenarios)", "",

@@ -4,8 +4,11 @@ the identical history (the gradient-free baselines are in tuning/blackbox.py).
 One step: draw the step's training batch (fresh indices per step, or the same batch every
 step), evaluate the cost of the current feasible gains and its gradient with respect to the
 unconstrained parameters (reverse mode through the checkpointed scan), and apply
-``apply_if_finite(chain(clip_by_global_norm, adam))``. Every ``val_every`` steps the gains are
-scored on a fixed validation set; the best are kept, and the run stops early after
+``apply_if_finite(chain(clip_by_global_norm, adam))``. With a tail risk the step draws
+``Risk.screen_size(batch)`` scenarios, ranks them by a forward pass of the same cost and takes
+the gradient through the ``batch`` worst only (tail screening, tuning/risk.py): the gradient
+of the risk of all of them, at the reverse-pass cost of ``batch``. Every ``val_every`` steps
+the gains are scored on a fixed validation set; the best are kept, and the run stops early after
 ``patience`` evaluations without improvement. A step whose training cost is not finite (a
 scenario diverged) sends the iterate back to the best validated gains and halves the step.
 """
@@ -50,6 +53,9 @@ class TunerOptions:
     # per (N m)^2 s above the torque limit (surrogate only); None: balanced (objective.py)
     limit_weight: float | None = None
     risk: Risk = Risk()      # how a batch's per-scenario costs become one (tuning/risk.py)
+    # with a tail risk: draw Risk.screen_size(batch) scenarios per step, differentiate the
+    # batch worst (tuning/risk.py)
+    tail_screen: bool = True
 
 
 def make_optimizer(opts: TunerOptions):
@@ -62,6 +68,8 @@ class Tuner:
     def __init__(self, setup, dist, opts: TunerOptions):
         self.setup, self.dist, self.opts = setup, dist, opts
         self.param = Parametrization(setup.system.gains)
+        # scenarios per training draw (validation_batches scales with it)
+        self.screen = opts.risk.screen_size(opts.batch) if opts.tail_screen else opts.batch
         # reported costs: the plant as configured (clipped torque if limited)
         cost = make_cost(setup, opts.weights, checkpoint=False, risk=opts.risk)
         self.cost_of_gains = jax.jit(cost)
@@ -73,11 +81,28 @@ class Tuner:
         # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
         self.limit_weight = 0.0
         if setup.system.torque_limited:
+            # balanced on the first batch of the stream, whatever the risk: the same weight,
+            # so the same surrogate, as the mean's (a tail-balanced weight, 4x smaller on the
+            # default task, measured no better: BENCHMARKS.md, tail screening)
             self.limit_weight = (opts.limit_weight if opts.limit_weight is not None else
                                  balanced_limit_weight(setup, setup.system.gains,
-                                                       self.train_batch(0)))
-        surrogate = make_cost(surrogate_setup(setup), opts.weights,
-                              limit_weight=self.limit_weight, risk=opts.risk)
+                                                       scenario_batch(dist, setup.system,
+                                                                      opts.seed, 0,
+                                                                      opts.batch)))
+        sur = surrogate_setup(setup)
+        if self.screen > opts.batch:
+            # the tail of the screened draw: the batch largest costs with their weights
+            # (the rest are 0: Risk.screen_size keeps the tail mass within the batch)
+            w = opts.risk.tail_weights(self.screen)
+            weights = jnp.asarray(w[:opts.batch] / w.sum(), setup.system.gains.k1.dtype)
+            per = make_scenario_costs(sur, opts.weights, limit_weight=self.limit_weight)
+            surrogate = lambda g, tail: jnp.sum(weights * per(g, tail))  # noqa: E731
+            ranking = make_scenario_costs(sur, opts.weights, checkpoint=False,
+                                          limit_weight=self.limit_weight)
+            self.screen_costs = jax.jit(lambda u, s: ranking(self.gains(u), s))
+        else:
+            surrogate = make_cost(sur, opts.weights, limit_weight=self.limit_weight,
+                                  risk=opts.risk)
 
         def objective(u, scenarios):
             g = feasible_gains(self.param, u, opts.budget, opts.bound_kind)
@@ -89,8 +114,9 @@ class Tuner:
     # ------------------------------------------------------------------ pieces
     @property
     def trajectory_seconds_per_evaluation(self) -> float:
-        """Simulated time of one evaluation (a batch of scenarios over the horizon)."""
-        return self.opts.batch * float(self.setup.grid.t_final)
+        """Simulated time of one evaluation (a training draw of scenarios over the horizon;
+        a screened gradient step simulates the tail's again, in its reverse pass)."""
+        return self.screen * float(self.setup.grid.t_final)
 
     def gains(self, u):
         return feasible_gains(self.param, u, self.opts.budget, self.opts.bound_kind)
@@ -99,9 +125,22 @@ class Tuner:
         return float(jnp.max(joint_bound(g, self.opts.bound_kind)))
 
     def train_batch(self, step: int):
-        first = step * self.opts.batch if self.opts.fresh_batches else 0
-        return scenario_batch(self.dist, self.setup.system, self.opts.seed, first,
-                              self.opts.batch)
+        """The scenarios of training step ``step`` (``self.screen`` of them)."""
+        first = step * self.screen if self.opts.fresh_batches else 0
+        return scenario_batch(self.dist, self.setup.system, self.opts.seed, first, self.screen)
+
+    def step_value_and_grad(self, u, step: int):
+        """The training cost at ``u`` on step ``step``'s scenarios and its gradient; with
+        tail screening, through the tail that a forward pass ranks (NaN when a screened
+        scenario diverged, as the sort over all of them would be)."""
+        scenarios = self.train_batch(step)
+        if self.screen == self.opts.batch:
+            return self.value_and_grad(u, scenarios)
+        costs = np.asarray(self.screen_costs(u, scenarios))
+        if not np.isfinite(costs).all():
+            return jnp.nan, jax.tree_util.tree_map(jnp.zeros_like, u)
+        tail = np.argsort(-costs, kind="stable")[:self.opts.batch]
+        return self.value_and_grad(u, jax.tree_util.tree_map(lambda a: a[tail], scenarios))
 
     def set_cost(self, g, seed_offset: int, batches: int) -> float:
         """The cost (the risk of the per-scenario costs, the mean by default) of the set made
@@ -109,6 +148,12 @@ class Tuner:
         training size, so one compiled function serves every evaluation)."""
         return self.opts.risk.of_values(np.concatenate(
             [np.asarray(self.scenario_costs(g, b)) for b in self.batches(seed_offset, batches)]))
+
+    @property
+    def validation_batches(self) -> int:
+        """Batches in the validation set: ``val_batches`` per screened draw's worth of
+        scenarios (a tail risk is judged on as many scenarios as it is tuned on)."""
+        return self.opts.val_batches * -(-self.screen // self.opts.batch)
 
     def batches(self, seed_offset: int, count: int):
         """The first ``count`` batches (training size) of the stream ``seed + seed_offset``."""
@@ -153,7 +198,7 @@ class Tuner:
         while state["step"] < o.steps and not state["stopped_early"]:
             s = state["step"]
             g = self.gains(state["u"])
-            loss, grad = self.value_and_grad(state["u"], self.train_batch(s))
+            loss, grad = self.step_value_and_grad(state["u"], s)
             grad_norm = float(jnp.sqrt(sum(jnp.sum(x**2) for x in
                                            jax.tree_util.tree_leaves(grad))))
             row = {"step": s, **gain_columns(g), "loss": float(loss),
@@ -162,7 +207,7 @@ class Tuner:
             # gains at which a training scenario diverged are not validated (they must not
             # become the best, which a diverged step returns to)
             if finite and (s % o.val_every == 0 or s == o.steps - 1):
-                val = self.set_cost(g, VALIDATION_SEED_OFFSET, o.val_batches)
+                val = self.set_cost(g, VALIDATION_SEED_OFFSET, self.validation_batches)
                 row["val_loss"] = val
                 if state["best_val"] is None or val < state["best_val"]:
                     state["best_val"], state["best_u"], state["since_best"] = val, state["u"], 0

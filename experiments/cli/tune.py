@@ -58,6 +58,10 @@ def add_arguments(p):
     p.add_argument("--risk", default=D.risk,
                    help="the objective over scenarios: mean, or cvar:A, the mean of the "
                         f"worst 1 - A of them ({D.risk})")
+    p.add_argument("--no-tail-screen", dest="tail_screen", action="store_false",
+                   help="with --risk cvar:A, differentiate through the batch itself (default: "
+                        "rank batch / (1 - A) scenarios by a forward pass and differentiate "
+                        "through the batch worst)")
     p.add_argument("--verify", type=int, default=D.verify,
                    help="held-out Monte Carlo scenarios run with the starting and the tuned "
                         f"gains ({D.verify}; 0: none)")
