@@ -350,6 +350,7 @@ def adaptive_loop(t_final: float, save_every: float,
             step = method.step(rhs, t, y, h, k1)
         y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
+        estimate_ok = jnp.isfinite(norm) & (norm <= 1.0)     # before any kink's factor
         kinks0 = loop_kinks(system, out_start)
         kinks1 = loop_kinks(system, out_end)
         # the floor: h_min, or where the precision cannot tell t + h from t (_TIME_ULPS)
@@ -372,7 +373,12 @@ def adaptive_loop(t_final: float, save_every: float,
         margin = _KINK_MARGIN
         if graded:
             margin = jnp.where(warp.graded, _GRADED_KINK_MARGIN, _KINK_MARGIN)
-        land = (accept & (theta > margin) & (theta < 1 - margin) & ~at_floor
+        # Landing is judged by the pair's own estimate, not by the scaled norm: the step
+        # is not taken, the step that ends at the kink is, and it is judged when tried.
+        # Judged by the scaled norm, a step with the kink inside was shrunk again and
+        # again with the kink still inside, and landed on it at last from the same start
+        # (measured: ~4 % of a study's attempts; BENCHMARKS.md, optimisation log 26).
+        land = (estimate_ok & (theta > margin) & (theta < 1 - margin) & ~at_floor
                 & land_on_kinks)
         accept = accept & ~land
         if decision is not None:
