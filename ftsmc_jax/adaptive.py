@@ -9,13 +9,14 @@ estimate), measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` 
 state (arm, velocity filter, network weights), accepts the step when the norm is <= 1 and
 proposes the next step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h *
 safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejected step is
-retried from the same state with a smaller step. An accepted step across a kink of the loop (a
+retried from the same state with a smaller step. A step across a kink of the loop (a
 zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
 Hoelder-continuous, and with a torque limit a joint's commanded torque reaching it:
-``loop_kinks``) is retried as a step that ends at the kink: the error estimate is not to be
-trusted across it (``_KINK_MARGIN``). The step that ends at a kink and the one that starts
-from it are graded (``ftsmc_jax.time_warp``): taken in a warped time whose rate vanishes at the
-kink, where the pair's estimate is sound again. Next to a kink the estimate of an ungraded
+``loop_kinks``), whose own error estimate is within the tolerance, is retried as a step that
+ends at the kink: the error estimate is not to be trusted across it (``_KINK_MARGIN``). The
+step that ends at a kink and the one that starts from it are graded (``ftsmc_jax.time_warp``):
+taken in a warped time whose rate vanishes at the kink, where the pair's estimate is sound
+again. Next to a kink the estimate of an ungraded
 step is too small, so the error norm of such a step (ending just short of one, starting just
 past it, or crossing one near an end) is scaled up (``_KINK_SAFETY``).
 
@@ -165,8 +166,8 @@ _PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
 _PACE_GRACE = 10
 
 
-#: a kink of the loop (a zero crossing of ``loop_kinks``) inside an accepted step, more
-#: than this fraction of the step from either end, sends the step back to end at the kink.
+#: a kink of the loop (a zero crossing of ``loop_kinks``) inside a step whose estimate passes,
+#: more than this fraction of the step from either end, sends the step back to end at the kink.
 #: Why: across a point where the right-hand side is only Hoelder-continuous (sig(S)^a2 of (9)
 #: at S = 0) the pair's error estimate misses much of the error, by a factor that depends on
 #: where the kink falls among the stages (measured, case 15 of the accuracy cases at rtol
