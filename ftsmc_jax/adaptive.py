@@ -16,9 +16,9 @@ Hoelder-continuous, and with a torque limit a joint's commanded torque reaching 
 ends at the kink: the error estimate is not to be trusted across it (``_KINK_MARGIN``). The
 step that ends at a kink and the one that starts from it are graded (``ftsmc_jax.time_warp``):
 taken in a warped time whose rate vanishes at the kink, where the pair's estimate is sound
-again. Next to a kink the estimate of an ungraded
-step is too small, so the error norm of such a step (ending just short of one, starting just
-past it, or crossing one near an end) is scaled up (``_KINK_SAFETY``).
+again. Next to a kink the estimate of an ungraded step is too small, so the error norm of such
+a step (ending just short of one, starting just past it, or crossing one near an end) is scaled
+up (``_KINK_SAFETY``).
 
 What the rollout of the fixed grid does stays the same in kind: the controller is evaluated
 in every stage, chart controllers are stepped in the surface chart, and the metrics are
@@ -351,7 +351,8 @@ def adaptive_loop(t_final: float, save_every: float,
             step = method.step(rhs, t, y, h, k1)
         y1, err, out_end = step.y1, step.error, step.out_end
         norm = jax.lax.stop_gradient(error_norm(err, y, y1, tol))
-        estimate_ok = jnp.isfinite(norm) & (norm <= 1.0)     # before any kink's factor
+        finite = jnp.isfinite(norm)       # the kink's factor below is finite: it stays so
+        estimate_ok = finite & (norm <= 1.0)     # before any kink's factor
         kinks0 = loop_kinks(system, out_start)
         kinks1 = loop_kinks(system, out_end)
         # the floor: h_min, or where the precision cannot tell t + h from t (_TIME_ULPS)
@@ -366,7 +367,6 @@ def adaptive_loop(t_final: float, save_every: float,
             if graded:
                 safety = jnp.where(warp.graded, _GRADED_KINK_SAFETY, _KINK_SAFETY)
             norm = norm * jnp.where(near & ~at_floor, safety, 1.0)
-        finite = jnp.isfinite(norm)
         accept = (finite & (norm <= 1.0)) | at_floor
         # a kink of the loop inside the step (_KINK_MARGIN): retry with the step ending at it;
         # a decision like the step size, so held constant under differentiation
