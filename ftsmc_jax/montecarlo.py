@@ -26,6 +26,7 @@ and formats every float with ``repr``.
 """
 from __future__ import annotations
 
+import collections
 import concurrent.futures
 import dataclasses
 import json
@@ -250,6 +251,16 @@ def slice_indices(w: int, lanes: int, n: int) -> np.ndarray:
     return np.minimum(np.arange(w * lanes, (w + 1) * lanes), n - 1).astype(np.int32)
 
 
+#: Slice programs built in this process, by everything they are made of (the resolved
+#: configuration, the scenario distribution, the seed and the queue's width; the gains and
+#: the plant enter as the ``System`` argument, so equal keys are equal programs): a study run
+#: again in one process (resumed, from a notebook, the verification of a resumed tuning run)
+#: reuses the traced and compiled programs instead of tracing them again.
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+_PROGRAMS_KEPT = 4
+_PROGRAMS_LOCK = threading.Lock()
+
+
 class StudyRunner:
     """The engine of one study in one output folder: compiled slice evaluation sharded over
     local devices, atomic chunk files, and the merge into ``scenarios.csv`` /
@@ -288,6 +299,19 @@ class StudyRunner:
             return self._compiled[key]
 
     # ------------------------------------------------------------------ evaluation
+    def _slice_program(self):
+        """The metrics program of a slice (``_study_fn``), shared by the runners of this
+        process with the same key (``_PROGRAMS``)."""
+        key = json.dumps(self.cfg, sort_keys=True) + repr((self.dist, self.seed,
+                                                           self.queue_lanes))
+        with _PROGRAMS_LOCK:
+            if key not in _PROGRAMS:
+                _PROGRAMS[key] = self._study_fn()
+                if len(_PROGRAMS) > _PROGRAMS_KEPT:
+                    _PROGRAMS.popitem(last=False)
+            _PROGRAMS.move_to_end(key)
+            return _PROGRAMS[key]
+
     def _study_fn(self, save=False, setup=None):
         dist, seed = self.dist, self.seed
         setup = setup or self.setup
@@ -353,7 +377,7 @@ class StudyRunner:
         slices = list(range(first, last + 1))
         # whole groups of one slice per device (the last group padded with its last slice)
         slices += [last] * (-len(slices) % self.n_devices)
-        fn = self._cached("metrics", self._study_fn)
+        fn = self._slice_program()
         group = self.lanes * self.n_devices
         indices = np.concatenate([slice_indices(w, self.lanes, self.n) for w in slices])
         parts = [self._sharded_call(fn, indices[k:k + group])

@@ -87,12 +87,12 @@ def test_gradients_through_the_adaptive_loop_match_central_differences():
         r = recording(setup.system.with_gains(unravel(theta)), setup.scenario)
         return jnp.sum(r.metrics.ise), r.steps.decisions
 
-    (_, decisions), grad = jax.jit(jax.value_and_grad(ise, has_aux=True))(theta0)
+    (value, decisions), grad = jax.jit(jax.value_and_grad(ise, has_aux=True))(theta0)
     grad = np.asarray(grad)
     assert grad.shape == (14,) and np.all(np.isfinite(grad))
     replayed = jax.jit(lambda th: jnp.sum(replaying(
         setup.system.with_gains(unravel(th)), setup.scenario, decisions).metrics.ise))
-    assert float(replayed(theta0)) == pytest.approx(float(ise(theta0)[0]), rel=1e-14)
+    assert float(replayed(theta0)) == pytest.approx(float(value), rel=1e-14)
     # a 1e-6 relative step: on a fixed step sequence the ISE is only piecewise smooth in the
     # gains (a stage's error component that crosses zero as a gain moves puts the kink of
     # |e|^a1 into it); 1e-3..1e-5 steps straddle such kinks (measured: 2e-4 off at 0.1 s)
@@ -127,13 +127,11 @@ def narrow_runner(tmp_path_factory):
     from ftsmc_jax.montecarlo import MonteCarloSpec, StudyRunner
 
     spec = MonteCarloSpec(n=40, seed=9, t_final=0.02, keep=0, overrides=tuple(DOPRI5))
-    cfg, compiled = spec.resolve(), {}
+    cfg = spec.resolve()
 
-    def make(chunk):
-        runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
-                             tmp_path_factory.mktemp("narrow"), max_lanes=16)
-        runner._compiled = compiled
-        return runner
+    def make(chunk):   # one compiled program for every chunking (the runners share it)
+        return StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
+                           tmp_path_factory.mktemp("narrow"), max_lanes=16)
     return make
 
 

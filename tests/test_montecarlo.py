@@ -79,12 +79,15 @@ def test_chunk_size_and_workers_do_not_change_the_results(reference, tmp_path):
 
 
 @pytest.mark.slow
-def test_four_devices_give_the_same_bytes(reference, tmp_path):
-    out = tmp_path / "four_devices"
-    p = _subprocess([*STUDY, "--chunk", "8", "--keep", "0", "--out", str(out)], devices=4)
+def test_two_devices_give_the_same_bytes(reference, tmp_path):
+    """One device per core, as on this machine: the one slice and its padding copy run at
+    once, one per device, and the assembled results are those of one device. (Each device
+    compiles its own copy of the program; with two, not four, the test costs half.)"""
+    out = tmp_path / "two_devices"
+    p = _subprocess([*STUDY, "--chunk", "8", "--keep", "0", "--out", str(out)], devices=2)
     _, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()
-    assert "on 4 device(s)" in err.decode()
+    assert "on 2 device(s)" in err.decode()
     assert _files(out) == _files(reference)
 
 
@@ -169,14 +172,11 @@ def narrow_runner(tmp_path_factory):
     """40 scenarios in 16-lane slices: three slices, the last one padded, each streamed
     through 5 lanes (so that lanes take new scenarios as others finish)."""
     spec = MonteCarloSpec(n=40, seed=9, t_final=0.01, keep=0)
-    cfg, compiled = spec.resolve(), {}
+    cfg = spec.resolve()
 
-    def make(chunk):
-        runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
-                             tmp_path_factory.mktemp("narrow"), max_lanes=16,
-                             queue_lanes=5)
-        runner._compiled = compiled   # one compiled program for every chunking
-        return runner
+    def make(chunk):   # one compiled program for every chunking (the runners share it)
+        return StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk),
+                           tmp_path_factory.mktemp("narrow"), max_lanes=16, queue_lanes=5)
     return make
 
 
@@ -221,6 +221,27 @@ def test_chunking_at_the_real_slice_width(tmp_path):
         assert runner.lanes == 1024
         texts.append(runner.csv_text(_evaluate_in_chunks(runner, chunk)))
     assert texts[0] == texts[1]
+
+
+def test_runners_share_a_program_only_where_it_is_the_same(tmp_path):
+    """Studies in one process share their slice program when everything it is made of is
+    equal (a resumed study, a notebook's second run), and never otherwise: other gains, seed,
+    horizon or queue width get their own (the gains enter it as an argument, so sharing one
+    across gains would be correct, but the key does not rely on it)."""
+    spec = MonteCarloSpec(n=8, seed=5, t_final=0.01, keep=0)
+
+    def program(s=spec, queue_lanes=3, **cfg_changes):
+        cfg = s.resolve()
+        for section, values in cfg_changes.items():
+            cfg[section] = {**cfg[section], **values}
+        return StudyRunner(cfg, s, tmp_path, queue_lanes=queue_lanes)._slice_program()
+
+    first = program()
+    assert program() is first and program(dataclasses.replace(spec, chunk=3)) is first
+    others = [program(controller={"k1": [2.0, 2.0]}), program(dataclasses.replace(spec, seed=6)),
+              program(dataclasses.replace(spec, t_final=0.02)), program(queue_lanes=4)]
+    assert all(p is not first for p in others)
+    assert len({id(p) for p in others}) == len(others)
 
 
 # ----------------------------------------------------------------------------- size check
@@ -310,11 +331,10 @@ def test_stalled_scenarios_are_recomputed_by_the_stiff_pair_for_any_chunking(tmp
     slices give the same bytes."""
     spec = MonteCarloSpec(n=5, seed=3, t_final=0.03, keep=0, torque_limit=50.0,
                           overrides=("simulation.method='dopri5'",))
-    cfg, compiled, texts = spec.resolve(), {}, []
+    cfg, texts = spec.resolve(), []
     for chunk in (5, 3):
         runner = StudyRunner(cfg, dataclasses.replace(spec, chunk=chunk), tmp_path / str(chunk),
                              max_lanes=4, queue_lanes=3)
-        runner._compiled = compiled
         data = _evaluate_in_chunks(runner, chunk)
         texts.append(runner.csv_text(data))
     redone = data["stiff_rerun"].astype(bool)

@@ -167,6 +167,27 @@ def test_one_python_call_runs_the_same_tuning_as_the_command(tuned_call):
 
 
 @pytest.mark.slow
+def test_tuners_of_equal_settings_share_their_programs_and_nothing_else(tuned):
+    """``build_tuner`` hands out copies that share the jitted programs of equal settings (so
+    the fixture's run, the command's resumed run below and these tests trace them once);
+    replacing an attribute of one copy leaves the others alone, and other settings get
+    their own programs."""
+    import dataclasses
+
+    from ftsmc_tuning.study import build_tuner, resolved_config
+
+    a, b = (build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))[0] for _ in range(2))
+    assert a is not b and a.value_and_grad is b.value_and_grad
+    assert a.scenario_costs is b.scenario_costs and a.limit_weight == b.limit_weight
+    b.value_and_grad = None
+    assert a.value_and_grad is not None
+    assert build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))[0].value_and_grad is a.value_and_grad
+    other = dataclasses.replace(TUNE_RUN, torque_limit=0.0)
+    c, _ = build_tuner(other, resolved_config(other))
+    assert c.value_and_grad is not a.value_and_grad and c.limit_weight == 0.0
+
+
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monkeypatch):
     import ftsmc_tuning.tuner as tuner_module
 
@@ -392,28 +413,35 @@ def test_a_diverged_training_step_returns_to_the_best_gains_with_half_the_step(t
 
 
 @pytest.mark.slow
-def test_tail_screening_gives_the_gradient_of_the_risk_of_the_whole_draw():
+def test_tail_screening_gives_the_gradient_of_the_risk_of_the_whole_draw(tuned):
     """With ``--risk cvar:A`` a step draws ``batch / (1 - A)`` scenarios, ranks them by a
     forward pass and differentiates through the ``batch`` worst only. Its value and gradient
-    must be those of the sort-based CVaR of the whole draw (tuning/risk.py), which fails if the
-    ranking picked other scenarios, weighted them otherwise, or lost the parametrization."""
+    must be those of the CVaR of the whole draw, which fails if the ranking picked other
+    scenarios, weighted them otherwise, or lost the parametrization. At level 0.75 the tail
+    of a draw of 8 is exactly its 2 worst, each of weight 1/2 (tuning/risk.py): the CVaR and
+    its gradient are the mean of theirs. Each scenario's own cost and gradient come from the
+    mean objective's program (the same surrogate and penalty weight) on a batch of that
+    scenario twice, ranked here with numpy."""
     import dataclasses
 
-    from ftsmc_tuning.objective import make_cost, surrogate_setup
     from ftsmc_tuning.study import build_tuner, resolved_config
 
     spec = dataclasses.replace(TUNE_RUN, risk="cvar:0.75")     # draw 8, tail mass 2
     tuner, _ = build_tuner(spec, resolved_config(spec))
+    mean_tuner, _ = build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))
     assert tuner.screen == 8 and tuner.validation_batches == 2 * 4
+    assert tuner.limit_weight == mean_tuner.limit_weight > 0
     u0 = jax.tree_util.tree_map(lambda a: a + 0.1, tuner.param.raw(tuner.setup.system.gains))
     draw = tuner.train_batch(0)
-    costs = np.asarray(tuner.screen_costs(u0, draw))
-    assert set(np.argsort(-costs)[:2]) != {0, 1}      # the tail is not the draw's first batch
-    whole = make_cost(surrogate_setup(tuner.setup), tuner.opts.weights,
-                      limit_weight=tuner.limit_weight, risk=tuner.opts.risk)
-    ref_value, ref_grad = jax.value_and_grad(lambda u: whole(tuner.gains(u), draw))(u0)
+    flat = lambda t: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])  # noqa: E731
+    own = [mean_tuner.value_and_grad(u0, jax.tree_util.tree_map(lambda a: a[np.array([i, i])], draw))
+           for i in range(8)]
+    costs = np.array([float(v) for v, _ in own])
+    np.testing.assert_allclose(np.asarray(tuner.screen_costs(u0, draw)), costs, rtol=1e-12)
+    worst = np.argsort(-costs)[:2]
+    assert set(worst) != {0, 1}      # the tail is not the draw's first batch
+    ref_value = costs[worst].mean()
+    ref = (flat(own[worst[0]][1]) + flat(own[worst[1]][1])) / 2
     value, grad = tuner.step_value_and_grad(u0, 0)
-    assert float(value) == pytest.approx(float(ref_value), rel=1e-12)
-    got, ref = (np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(t)])
-                for t in (grad, ref_grad))
-    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))
+    assert float(value) == pytest.approx(ref_value, rel=1e-12)
+    np.testing.assert_allclose(flat(grad), ref, rtol=1e-10, atol=1e-12 * np.max(np.abs(ref)))

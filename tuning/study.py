@@ -15,6 +15,8 @@ time, are run again).
 """
 from __future__ import annotations
 
+import collections
+import copy
 import csv
 import dataclasses
 import io
@@ -34,7 +36,6 @@ from ftsmc_jax.bounds import paper_total_bound
 from ftsmc_jax.builders import build_gains, build_setup
 from ftsmc_jax.config import ConfigError, to_toml
 from ftsmc_jax.forces import FAMILIES
-from ftsmc_jax.simulator import simulator
 from ftsmc_jax.scenarios import ScenarioDistribution
 
 from . import blackbox
@@ -163,10 +164,20 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
                            "config": cfg})
 
 
+#: Tuners built in this process, by everything that determines their programs (the resolved
+#: configuration, the scenario distribution and the options): ``build_tuner`` hands out copies
+#: of them, so that a second run on the same settings (a resumed run, a notebook that tunes
+#: again, the baselines' and tests' own tuners) reuses the traced and compiled programs
+#: instead of tracing them again (~30 s of a small run's 40 s, measured).
+_TUNERS: collections.OrderedDict = collections.OrderedDict()
+_TUNERS_KEPT = 4
+
+
 def build_tuner(spec: TuneSpec, cfg: dict):
     """The Tuner of ``spec`` on the resolved configuration, and the budget in force (None
-    without one)."""
-    setup = build_setup(cfg)
+    without one). Tuners of equal settings share their jitted programs (``_TUNERS``); each
+    call returns its own copy, whose attributes can be replaced without touching the
+    others."""
     budget = None if spec.no_budget else (
         spec.budget if spec.budget is not None
         else float(paper_total_bound(build_gains(cfg, jnp.float64))))
@@ -181,7 +192,14 @@ def build_tuner(spec: TuneSpec, cfg: dict):
                         patience=spec.patience, limit_weight=spec.limit_weight,
                         weights=CostWeights(spec.effort_weight, spec.variation_weight),
                         risk=parse_risk(spec.risk), tail_screen=spec.tail_screen)
-    return Tuner(setup, dist, opts), budget
+    # the frozen dataclasses' reprs hold every field (floats and tuples, no arrays)
+    key = json.dumps(cfg, sort_keys=True) + repr((dist, opts))
+    if key not in _TUNERS:
+        _TUNERS[key] = Tuner(build_setup(cfg), dist, opts)
+        if len(_TUNERS) > _TUNERS_KEPT:
+            _TUNERS.popitem(last=False)
+    _TUNERS.move_to_end(key)
+    return copy.copy(_TUNERS[key]), budget
 
 
 def history_csv(history) -> str:
@@ -412,7 +430,7 @@ def _held_out_floor(tuner, spec: TuneSpec):
 
 def _peaks_and_traces(tuner, g_start, g_tuned):
     """Held-out scenario 0 simulated with both gain sets (figure and peak torques)."""
-    sim = jax.jit(simulator(tuner.setup, save=True))
+    sim = tuner.trajectory
     scen = scenario_batch(tuner.dist, tuner.setup.system, tuner.opts.seed + TEST_SEED_OFFSET,
                           0, 1)
     one = jax.tree_util.tree_map(lambda a: a[0], scen)

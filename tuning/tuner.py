@@ -25,6 +25,7 @@ import numpy as np
 import optax
 
 from ftsmc_jax._output import write_npz_atomic
+from ftsmc_jax.simulator import simulator
 
 from .objective import (CostWeights, balanced_limit_weight, make_cost, make_scenario_costs,
                         scenario_batch, surrogate_setup)
@@ -78,6 +79,8 @@ class Tuner:
         # a group of candidates, each on its own batch (random search) or on one (CMA-ES)
         self.cost_of_gain_group = jax.jit(jax.vmap(cost))
         self.cost_of_candidates = jax.jit(jax.vmap(cost, in_axes=(0, None)))
+        # one scenario's saved trajectory (the report's figures and peak torques)
+        self.trajectory = jax.jit(simulator(setup, save=True))
         # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
         self.limit_weight = 0.0
         if setup.system.torque_limited:
