@@ -26,7 +26,6 @@ and formats every float with ``repr``.
 """
 from __future__ import annotations
 
-import collections
 import concurrent.futures
 import dataclasses
 import json
@@ -44,6 +43,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from . import study
 from ._machine import format_bytes, host_cores, memory_bytes
 from ._output import json_safe, write_npz_atomic, write_text_atomic
+from ._process_cache import ProcessCache
 from .bounds import bounds_report
 from .builders import build_gains, build_setup
 from .config import ConfigError
@@ -251,14 +251,10 @@ def slice_indices(w: int, lanes: int, n: int) -> np.ndarray:
     return np.minimum(np.arange(w * lanes, (w + 1) * lanes), n - 1).astype(np.int32)
 
 
-#: Slice programs built in this process, by everything they are made of (the resolved
-#: configuration, the scenario distribution, the seed and the queue's width; the gains and
-#: the plant enter as the ``System`` argument, so equal keys are equal programs): a study run
-#: again in one process (resumed, from a notebook, the verification of a resumed tuning run)
-#: reuses the traced and compiled programs instead of tracing them again.
-_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
-_PROGRAMS_KEPT = 4
-_PROGRAMS_LOCK = threading.Lock()
+#: Slice programs built in this process, by everything they are made of: the resolved
+#: configuration, the scenario distribution, the seed and the queue's width (the gains and
+#: the plant enter as the ``System`` argument)
+_PROGRAMS = ProcessCache()
 
 
 class StudyRunner:
@@ -304,13 +300,7 @@ class StudyRunner:
         process with the same key (``_PROGRAMS``)."""
         key = json.dumps(self.cfg, sort_keys=True) + repr((self.dist, self.seed,
                                                            self.queue_lanes))
-        with _PROGRAMS_LOCK:
-            if key not in _PROGRAMS:
-                _PROGRAMS[key] = self._study_fn()
-                if len(_PROGRAMS) > _PROGRAMS_KEPT:
-                    _PROGRAMS.popitem(last=False)
-            _PROGRAMS.move_to_end(key)
-            return _PROGRAMS[key]
+        return _PROGRAMS.get(key, self._study_fn)
 
     def _study_fn(self, save=False, setup=None):
         dist, seed = self.dist, self.seed

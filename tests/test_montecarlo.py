@@ -223,6 +223,34 @@ def test_chunking_at_the_real_slice_width(tmp_path):
     assert texts[0] == texts[1]
 
 
+def test_the_process_cache_makes_each_value_once_and_keeps_the_most_recent():
+    import threading
+
+    from ftsmc_jax._process_cache import ProcessCache
+
+    cache, made = ProcessCache(kept=2), []
+
+    def make(key):
+        def build():
+            made.append(key)
+            time.sleep(0.01)        # threads asking at once still get one value
+            return object()
+        return build
+
+    threads = [threading.Thread(target=cache.get, args=("a", make("a"))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    a = cache.get("a", make("a"))
+    cache.get("b", make("b"))
+    assert cache.get("a", make("a")) is a        # used last: "b" is now the oldest
+    cache.get("c", make("c"))
+    assert cache.get("a", make("a")) is a and made == ["a", "b", "c"]
+    cache.get("b", make("b"))                   # "b" was dropped, so it is made again
+    assert made == ["a", "b", "c", "b"]
+
+
 def test_runners_share_a_program_only_where_it_is_the_same(tmp_path):
     """Studies in one process share their slice program when everything it is made of is
     equal (a resumed study, a notebook's second run), and never otherwise: other gains, seed,

@@ -15,7 +15,6 @@ time, are run again).
 """
 from __future__ import annotations
 
-import collections
 import copy
 import csv
 import dataclasses
@@ -32,6 +31,7 @@ import numpy as np
 
 from ftsmc_jax import controllers, study
 from ftsmc_jax._output import write_json, write_text_atomic
+from ftsmc_jax._process_cache import ProcessCache
 from ftsmc_jax.bounds import paper_total_bound
 from ftsmc_jax.builders import build_gains, build_setup
 from ftsmc_jax.config import ConfigError, to_toml
@@ -169,8 +169,7 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
 #: of them, so that a second run on the same settings (a resumed run, a notebook that tunes
 #: again, the baselines' and tests' own tuners) reuses the traced and compiled programs
 #: instead of tracing them again (~30 s of a small run's 40 s, measured).
-_TUNERS: collections.OrderedDict = collections.OrderedDict()
-_TUNERS_KEPT = 4
+_TUNERS = ProcessCache()
 
 
 def build_tuner(spec: TuneSpec, cfg: dict):
@@ -194,12 +193,7 @@ def build_tuner(spec: TuneSpec, cfg: dict):
                         risk=parse_risk(spec.risk), tail_screen=spec.tail_screen)
     # the frozen dataclasses' reprs hold every field (floats and tuples, no arrays)
     key = json.dumps(cfg, sort_keys=True) + repr((dist, opts))
-    if key not in _TUNERS:
-        _TUNERS[key] = Tuner(build_setup(cfg), dist, opts)
-        if len(_TUNERS) > _TUNERS_KEPT:
-            _TUNERS.popitem(last=False)
-    _TUNERS.move_to_end(key)
-    return copy.copy(_TUNERS[key]), budget
+    return copy.copy(_TUNERS.get(key, lambda: Tuner(build_setup(cfg), dist, opts))), budget
 
 
 def history_csv(history) -> str:
