@@ -31,7 +31,6 @@ import dataclasses
 import json
 import shutil
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -283,16 +282,10 @@ class StudyRunner:
         self.workers = (spec.workers if spec.workers is not None
                         else max(1, host_cores() // self.n_devices))
         self.already_done = sum(self._chunk_path(c).exists() for c in range(self.n_chunks))
-        self._compiled = {}
-        self._compiling = threading.Lock()
-
-    def _cached(self, key, make):
-        """``self._compiled[key]``, made once even when worker threads ask at the same time
-        (two jitted copies of one function would compile twice)."""
-        with self._compiling:
-            if key not in self._compiled:
-                self._compiled[key] = make()
-            return self._compiled[key]
+        # the system on every device, once (worker threads share it; the slice program is in
+        # _PROGRAMS)
+        self._systems = ([jax.device_put(self.setup.system, d) for d in self.devices]
+                         if self.n_devices > 1 else None)
 
     # ------------------------------------------------------------------ evaluation
     def _slice_program(self):
@@ -396,8 +389,7 @@ class StudyRunner:
         results are bit-identical for any number of devices."""
         if self.n_devices == 1:
             return fn(self.setup.system, jnp.asarray(indices))
-        systems = self._cached("systems", lambda: [jax.device_put(self.setup.system, d)
-                                                   for d in self.devices])
+        systems = self._systems
         per = len(indices) // self.n_devices
         shares = [jax.device_put(indices[k * per:(k + 1) * per], d)
                   for k, d in enumerate(self.devices)]
