@@ -9,8 +9,12 @@ Torque limit. The gradient of a loop whose torque is hard-clipped is meaningless
 paper's law demands ~1e7 N m at the start, the clipped torque bangs between the limits, and
 every RK4 stage that lands in the narrow unclipped band sees a stiffness far beyond the
 explicit scheme's stability (measured: reverse-mode gradients of 1e29-1e31 against central
-differences of ~1e-6). So the *gradient* is taken through the unclipped loop with an exact
-penalty ``w_limit sum_i int (|tau_i| - limit)_+^2 dt`` (``surrogate_cost``), which has the
+differences of ~1e-6). A smooth saturation does not cure it, because the band's gain is the
+law's: with ``tau / (1 + |tau / L|^p)^(1/p)``, p = 1 to 64, the gradient is 1e35 to inf.
+Neither does error control, which resolves the band: dopri5 at rtol 1e-8 gives 1e21 on a
+default-task scenario whose central differences are 2e-4 (BENCHMARKS.md, "A smooth torque
+saturation for the gradient"). So the *gradient* is taken through the unclipped loop with an
+exact penalty ``w_limit sum_i int (|tau_i| - limit)_+^2 dt`` (``surrogate_cost``), which has the
 same value as the clipped loop wherever the torque stays within the limit; every cost that
 is *reported* (validation, held-out, the baseline's) is computed on the clipped plant.
 The penalty's weight sets which gains the gradient prefers, and a fixed one is wrong by
