@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from .arm import Arm
@@ -29,6 +30,19 @@ class Setup:
     metric_config: MetricConfig
     dtype: object
     theta: float
+
+
+def compiled_structure(setup: Setup) -> tuple:
+    """What a program built from ``setup`` depends on besides the arrays it takes as arguments
+    (the system and scenario): their tree structure (controller kind, torque limit on/off,
+    the e'' source, ...), shapes and dtypes, the whole ``[simulation]`` table (the grid or
+    the error control: method, tolerances and step budget included) and the metrics'
+    settings. Setups with equal keys compile to the same program; a hashable key."""
+    leaves, treedef = jax.tree_util.tree_flatten((setup.system, setup.scenario))
+    sim = setup.config["simulation"]
+    integration = tuple((k, sim[k]) for k in sorted(sim))
+    return (treedef, tuple((x.shape, str(x.dtype)) for x in leaves), integration,
+            setup.metric_config)
 
 
 def dtype_of(cfg) -> object:

@@ -35,6 +35,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.flatten_util import ravel_pytree
 
 
@@ -160,9 +161,27 @@ _R_H = ((10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707
          -6.594389125716872))
 
 
+def _lower_rows(rows, width):
+    """A ragged lower-triangular tableau as a ``(len(rows), width)`` table, zeros above."""
+    table = np.zeros((len(rows), width))
+    for i, row in enumerate(rows):
+        table[i, :len(row)] = row
+    return table
+
+
+_R_A_TABLE = _lower_rows(_R_A + ((),), 6)     # row 5 unused: stage 5 adds k_5 to stage 4's
+_R_CC_TABLE = _lower_rows(_R_CC, 6)
+
+
 def rodas4_step(rhs, t, y, h, k1) -> PairStep:
     """One RODAS step from ``(t, y)`` with ``k1 = rhs(t, y)[0]``, on the flattened state;
-    its ``dense`` is the interpolant's two combinations of the stages."""
+    its ``dense`` is the interpolant's two combinations of the stages.
+
+    Stages 2-6 are one loop over the tableau's rows, so the loop is traced and compiled once
+    for them rather than five times: the pair's program compiles in 15-35 % less time and
+    runs 14-16 % faster at 4 and 64 lanes (BENCHMARKS.md, optimisation log 29). A row's sums
+    run over every earlier stage slot; the slots not yet computed hold zeros, and their
+    coefficients are zero."""
     flat, unravel = ravel_pytree(y)
 
     def f(s, v):
@@ -172,20 +191,22 @@ def rodas4_step(rhs, t, y, h, k1) -> PairStep:
     f_t = jax.jvp(lambda s: f(s, flat), (t,), (jnp.ones_like(t),))[1]
     eye = jnp.eye(flat.size, dtype=flat.dtype)
     lu = jax.scipy.linalg.lu_factor(eye / (_R_GAMMA * h) - jac)
-    ks = []
-    u = flat
-    for i in range(6):
-        if i == 0:
-            fi = ravel_pytree(k1)[0]
-        else:
-            # stages 1-4 from y; stage 5's argument is the embedded solution, y + ... + k_5
-            u = (flat + sum(a * ks[j] for j, a in enumerate(_R_A[i])) if i < 5
-                 else u + ks[4])
-            fi = f(t + _R_C[i] * h, u)
-        b = fi + sum((c / h) * ks[j] for j, c in enumerate(_R_CC[i]))
-        if _R_D[i]:
-            b = b + (_R_D[i] * h) * f_t
-        ks.append(jax.scipy.linalg.lu_solve(lu, b))
+    dtype = flat.dtype
+    a_table, cc_table = jnp.asarray(_R_A_TABLE, dtype), jnp.asarray(_R_CC_TABLE, dtype)
+    c_row, d_row = jnp.asarray(_R_C, dtype), jnp.asarray(_R_D, dtype)
+    k_first = jax.scipy.linalg.lu_solve(lu, ravel_pytree(k1)[0] + (_R_D[0] * h) * f_t)
+    ks = jnp.zeros((6, flat.size), dtype).at[0].set(k_first)
+
+    def stage(i, carry):
+        ks, u = carry
+        # stages 1-4 from y; stage 5's argument is the embedded solution, y + ... + k_5
+        combined = sum(a_table[i, j] * ks[j] for j in range(5))
+        u = jnp.where(i < 5, flat + combined, u + ks[4])
+        b = f(t + c_row[i] * h, u) + sum((cc_table[i, j] / h) * ks[j] for j in range(5))
+        b = jnp.where(d_row[i] != 0, b + (d_row[i] * h) * f_t, b)
+        return ks.at[i].set(jax.scipy.linalg.lu_solve(lu, b)), u
+
+    ks, u = jax.lax.fori_loop(1, 6, stage, (ks, flat))
     y1 = unravel(u + ks[5])
     k_end, out_end = rhs(t + h, y1)
     dense = tuple(unravel(sum(c * ks[j] for j, c in enumerate(row))) for row in _R_H)

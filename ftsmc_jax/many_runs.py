@@ -16,7 +16,7 @@ import jax
 import numpy as np
 
 from ._pytree import tree_stack
-from .builders import Setup, build_setup
+from .builders import Setup, build_setup, compiled_structure
 from .closed_loop import Outputs
 from .simulator import simulator
 
@@ -38,23 +38,13 @@ class RunResult:
     steps: dict | None = None
 
 
-def _group_key(setup: Setup):
-    leaves, treedef = jax.tree_util.tree_flatten((setup.system, setup.scenario))
-    # the grid or the error control is built from the whole [simulation] table (method,
-    # tolerances, step budget included; TimeGrid has no ==)
-    sim = setup.config["simulation"]
-    integration = tuple((k, sim[k]) for k in sorted(sim))
-    return (treedef, tuple((x.shape, str(x.dtype)) for x in leaves), integration,
-            setup.metric_config)
-
-
 def group_runs(configs: dict) -> list[list[tuple[str, Setup]]]:
     """Setups of ``configs`` (name -> resolved config) grouped by compiled structure, the
     largest group first."""
     groups: dict = {}
     for name, cfg in configs.items():
         setup = build_setup(cfg)
-        groups.setdefault(_group_key(setup), []).append((name, setup))
+        groups.setdefault(compiled_structure(setup), []).append((name, setup))
     return sorted(groups.values(), key=len, reverse=True)
 
 

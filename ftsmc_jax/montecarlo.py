@@ -44,7 +44,7 @@ from ._machine import format_bytes, host_cores, memory_bytes
 from ._output import json_safe, write_npz_atomic, write_text_atomic
 from ._process_cache import ProcessCache
 from .bounds import bounds_report
-from .builders import build_gains, build_setup
+from .builders import build_gains, build_setup, compiled_structure
 from .config import ConfigError
 from .closed_loop import Outputs
 from .forces import FAMILIES
@@ -290,9 +290,11 @@ class StudyRunner:
     # ------------------------------------------------------------------ evaluation
     def _slice_program(self):
         """The metrics program of a slice (``_study_fn``), shared by the runners of this
-        process with the same key (``_PROGRAMS``)."""
-        key = json.dumps(self.cfg, sort_keys=True) + repr((self.dist, self.seed,
-                                                           self.queue_lanes))
+        process whose programs are the same (``_PROGRAMS``). The key is the program's
+        structure, not the configuration's values: the system is an argument, so studies
+        that differ only in gains (a tuning run's two verification studies, on two threads)
+        share one program and compile it once."""
+        key = (compiled_structure(self.setup), repr((self.dist, self.seed, self.queue_lanes)))
         return _PROGRAMS.get(key, self._study_fn)
 
     def _study_fn(self, save=False, setup=None):

@@ -279,10 +279,10 @@ class _OutOfTime(Exception):
     pass
 
 
-def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict:
+def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS, **tolerances) -> dict:
     """One scipy solve (no cache): t, q, dq at the samples, the run time and solver counts;
     or, where scipy fails or the solve runs past ``max_seconds``, ``ok = False`` with the
-    message and the time reached."""
+    message and the time reached. ``tolerances`` (``rtol``, ``atol``) replace the method's."""
     from scipy.integrate import solve_ivp
 
     chart = method.endswith(CHART)
@@ -297,7 +297,7 @@ def integrate(case: Case, method: str, max_seconds: float = MAX_SECONDS) -> dict
             raise _OutOfTime
         return rhs(t, y)
 
-    settings = dict(METHODS[method])
+    settings = {**METHODS[method], **tolerances}
     y0 = case.initial_vector(chart)
     if isinstance(settings["atol"], tuple):     # (q, the rest of the state)
         atol_q, atol_rest = settings["atol"]

@@ -252,24 +252,39 @@ def test_the_process_cache_makes_each_value_once_and_keeps_the_most_recent():
 
 
 def test_runners_share_a_program_only_where_it_is_the_same(tmp_path):
-    """Studies in one process share their slice program when everything it is made of is
-    equal (a resumed study, a notebook's second run), and never otherwise: other gains, seed,
-    horizon or queue width get their own (the gains enter it as an argument, so sharing one
-    across gains would be correct, but the key does not rely on it)."""
+    """Studies in one process share their slice program where it is the same program: a
+    resumed study, a notebook's second run, and studies that differ only in gains (a tuning
+    run's two verification studies: the system is the program's argument). Another
+    controller, seed, horizon or queue width gets its own. A study of other gains run through
+    the shared program gives the bytes of one run through its own program."""
     spec = MonteCarloSpec(n=8, seed=5, t_final=0.01, keep=0)
 
-    def program(s=spec, queue_lanes=3, **cfg_changes):
+    def config(s=spec, **cfg_changes):
         cfg = s.resolve()
         for section, values in cfg_changes.items():
             cfg[section] = {**cfg[section], **values}
-        return StudyRunner(cfg, s, tmp_path, queue_lanes=queue_lanes)._slice_program()
+        return cfg
+
+    def program(s=spec, queue_lanes=3, **cfg_changes):
+        return StudyRunner(config(s, **cfg_changes), s, tmp_path,
+                           queue_lanes=queue_lanes)._slice_program()
 
     first = program()
     assert program() is first and program(dataclasses.replace(spec, chunk=3)) is first
-    others = [program(controller={"k1": [2.0, 2.0]}), program(dataclasses.replace(spec, seed=6)),
+    assert program(controller={"k1": [2.0, 2.0]}) is first
+    others = [program(controller={"kind": "ftsmc"}), program(dataclasses.replace(spec, seed=6)),
               program(dataclasses.replace(spec, t_final=0.02)), program(queue_lanes=4)]
     assert all(p is not first for p in others)
     assert len({id(p) for p in others}) == len(others)
+
+    other_gains = config(controller={"k1": [2.0, 2.0]})
+    shared = StudyRunner(other_gains, spec, tmp_path / "shared", queue_lanes=3)
+    own = StudyRunner(other_gains, spec, tmp_path / "own", queue_lanes=3)
+    own._slice_program = own._study_fn          # a program of its own, not the shared one
+    a, b = shared.evaluate(0, spec.n), own.evaluate(0, spec.n)
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a)
+    paper = StudyRunner(config(), spec, tmp_path / "paper", queue_lanes=3).evaluate(0, spec.n)
+    assert paper["ise"].tobytes() != a["ise"].tobytes()     # the gains matter here
 
 
 # ----------------------------------------------------------------------------- size check

@@ -52,11 +52,15 @@ def test_rodas4_steps_a_stiff_closed_form_that_the_explicit_pair_cannot():
 
 #: accuracy case 16 over its first 0.1 s: the commanded torque starts far above the 50 N m
 #: limit and the loop turns stiff within 25 ms (one joint clipped, the other not): scipy's
-#: DOP853 and LSODA reach t = 0.024 s in 120 s; Radau takes ~10 s
+#: DOP853 and LSODA reach t = 0.024 s in 120 s; Radau solves it (STIFF_REFERENCE)
 STIFF_LIMITED = dataclasses.replace(
     next(c for c in all_cases() if c.name.startswith("16-")), name="stiff-limited",
     t_final=0.1)
 STIFF_TOLERANCE = 1e-6
+#: Radau's tolerances for that reference: at rtol 1e-9 it is within 1.2e-10 rad of Radau at the
+#: reference cases' rtol 1e-11, four decades inside STIFF_TOLERANCE, in 7 s instead of 46 s
+#: (271,342 evaluations of the NumPy loop against 35,539; measured)
+STIFF_REFERENCE = dict(rtol=1e-9, atol=1e-11)
 
 
 @pytest.mark.slow
@@ -65,10 +69,10 @@ def test_a_stiff_run_is_recomputed_by_rodas4_and_matches_radau(tmp_path):
     default with a limit is RODAS itself): alone (``stiff_fallback = "none"``) it is halted
     by its pace check, flagged, and names the remedy; with its default fallback the run is
     recomputed by RODAS, unflagged, ``stiff_rerun``, and agrees with scipy's Radau (rtol
-    1e-11) to 1e-6 rad."""
+    1e-9, ``STIFF_REFERENCE``) to 1e-6 rad."""
     from ftsmc_experiments.cli import main
 
-    ref = integrate(STIFF_LIMITED, "Radau")
+    ref = integrate(STIFF_LIMITED, "Radau", **STIFF_REFERENCE)
     assert ref["ok"], ref["message"]
     runs = {}
     explicit_pair = ["simulation.method='dopri5'"]
