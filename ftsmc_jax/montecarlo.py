@@ -250,9 +250,9 @@ def slice_indices(w: int, lanes: int, n: int) -> np.ndarray:
     return np.minimum(np.arange(w * lanes, (w + 1) * lanes), n - 1).astype(np.int32)
 
 
-#: Slice programs built in this process, by everything they are made of: the resolved
-#: configuration, the scenario distribution, the seed and the queue's width (the gains and
-#: the plant enter as the ``System`` argument)
+#: Slice programs built in this process, by everything they are made of: the setup's compiled
+#: structure (``builders.compiled_structure``), the scenario distribution, the seed and the
+#: queue's width (the gains and the plant enter as the ``System`` argument)
 _PROGRAMS = ProcessCache()
 
 

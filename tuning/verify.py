@@ -53,7 +53,8 @@ def verify(spec, configs: dict, out: Path, n: int, log=None) -> dict:
 
     The studies run at once, on threads that share the cores: each is independent of the
     others, and a study of one chunk (the default 1024 scenarios) keeps one core busy
-    (ftsmc_jax.montecarlo). Results do not depend on it."""
+    (ftsmc_jax.montecarlo). They differ only in gains, so they share one compiled program,
+    compiled once. Results do not depend on it."""
     workers = max(1, host_cores() // max(1, len(configs)))
 
     def one(name, cfg):
