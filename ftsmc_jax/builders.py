@@ -39,6 +39,7 @@ def compiled_structure(setup: Setup) -> tuple:
     the error control: method, tolerances and step budget included) and the metrics'
     settings. Setups with equal keys compile to the same program; a hashable key."""
     leaves, treedef = jax.tree_util.tree_flatten((setup.system, setup.scenario))
+    # the grid or the error control by the table it is built from (TimeGrid has no ==)
     sim = setup.config["simulation"]
     integration = tuple((k, sim[k]) for k in sorted(sim))
     return (treedef, tuple((x.shape, str(x.dtype)) for x in leaves), integration,
