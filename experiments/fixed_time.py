@@ -7,8 +7,8 @@ each controller on the paper's uncertain plant and on the ideal plant (no model 
 external force). Per run it measures the reaching time (first |S_i| <= the reaching band) and
 the settling time (last exit of |e_i| from ``--band`` rad), and compares their suprema with
 the exact bounds T1*, T1* + T2* and the paper's T0 and T3 (docs/model.md §5). It fits the
-log-log slope of settling time against |e0|: for a law without a fixed-time bound (``ntsmc``)
-it is positive.
+log-log slope of settling time against |e0| over the starts outside the band (one inside it
+settles at t = 0): for a law without a fixed-time bound (``ntsmc``) it is positive.
 
 On the ideal plant a surface that obeys the reaching law (9) (``ftsmc``, ``ftsmc-rbf``; the
 registry entry's ``obeys_reaching_law``) does so exactly, so each run's
@@ -238,8 +238,12 @@ def _summarise(kind, plant, reach, settle, diverged, magnitudes, t1, t2, b, t_fi
         err = np.abs(finite_reach - predicted)
         out["exact_reaching_prediction"] = predicted.tolist()
         out["exact_prediction_error"] = float(np.nanmax(err[ok])) if ok.any() else None
-    if settled.sum() >= 3:
-        out["settling_slope"] = log_log_slope(magnitudes[settled], worst_settle[settled])
+    # a start already inside the band settles at t = 0 (log 0 = -inf, which made the slope
+    # NaN whenever e0_min was below the band, as by default); it says nothing about how the
+    # settling time grows with |e0|
+    grows = settled & (worst_settle > 0)
+    if grows.sum() >= 3:
+        out["settling_slope"] = log_log_slope(magnitudes[grows], worst_settle[grows])
     return out
 
 

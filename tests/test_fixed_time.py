@@ -60,6 +60,21 @@ def test_summary_states_the_comparison_with_T3(result):
         assert ("NOT within" not in line) is within
 
 
+def test_the_settling_slope_leaves_out_starts_inside_the_band():
+    """Starts below the band settle at t = 0 (the default e0_min, 1e-3 rad, is below the
+    5e-3 rad band): the slope is that of the others, not NaN."""
+    from ftsmc_experiments.fixed_time import _summarise
+
+    m = np.geomspace(1e-3, 3.0, 12)
+    inside = m < 5e-3
+    settle = np.where(inside, 0.0, 0.2 * m**0.5)[:, None] * np.ones(2)
+    t1, t2 = np.full(2, 0.1), np.full(2, 0.2)
+    r = _summarise("ntsmc", "ideal", np.full((12, 2), 0.05), settle, np.zeros(12, bool), m,
+                   t1, t2, {"paper_T0": 1.0, "paper_T3": 1.0}, 5.0, None)
+    assert r["settling_slope"]["n"] == int((~inside).sum()) == 9
+    assert r["settling_slope"]["slope"] == pytest.approx(0.5, rel=1e-12)
+
+
 def test_log_log_slope_of_a_power_law():
     x = np.geomspace(0.01, 3, 12)
     s = log_log_slope(x, 2.0 * x**0.7)
