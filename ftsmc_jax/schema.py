@@ -48,10 +48,12 @@ FLOAT32_RTOL = 1e-6
 #: the default relative tolerance: float64 at the tolerance that meets 1e-5 rad on the
 #: accuracy cases (BENCHMARKS.md, error control); float32 at what it resolves
 DEFAULT_RTOL = {"float64": 1e-10, "float32": 1e-5}
-#: a Monte Carlo study's: the loosest decade at which every accuracy case and every sampled
-#: scenario stayed within 1e-5 rad with a margin of 30x (largest 3.2e-7 rad; 1e-7 reached
-#: 1.5e-5), at 0.44 of the attempts of 1e-10 (BENCHMARKS.md, "The Monte Carlo tolerance")
-MONTECARLO_RTOL = {"float64": 1e-8, "float32": 1e-5}
+#: a Monte Carlo study's: the loosest decade at which every accuracy case stays within 1e-5
+#: rad in each of 8 rounding-level copies (a single run's error is one draw from a spread of
+#: up to ~100x: at 1e-8 the sensitive case's copies reached 1.001e-5, and 8.0e-5 in twelve
+#: other copies; at 1e-9 48 copies stayed within 2.1e-6). Its cost: BENCHMARKS.md, "One run's
+#: error is one draw"; tests/test_reference_accuracy.py checks it.
+MONTECARLO_RTOL = {"float64": 1e-9, "float32": 1e-5}
 
 
 def _rtol_of(table, sim):
@@ -177,7 +179,7 @@ SIMULATION = Section("simulation", (
         "4(3), L-stable, for stiff (torque-limited) loops; rk4: the graded fixed grid (no "
         "error estimate; the default of `fixed-time` and `tune`, docs/model.md §6)"),
     Key("rtol", DERIVED, rule=POSITIVE, derive=_default_rtol,
-        derived_text="1e-10, `montecarlo` 1e-8; float32: 1e-5",
+        derived_text="1e-10, `montecarlo` 1e-9; float32: 1e-5",
         help="dopri5, rodas4: relative tolerance of the error norm (docs/model.md §6)"),
     Key("atol", DERIVED, rule=POSITIVE, derive=_default_atol,
         derived_text="rtol/100",

@@ -77,15 +77,16 @@ def test_a_study_default_is_derived_under_the_file_and_the_overrides(tmp_path):
     assert MONTECARLO_RTOL["float64"] != DEFAULT_RTOL["float64"]
     assert resolve_config()["simulation"]["rtol"] == DEFAULT_RTOL["float64"]
     sim = study()
-    assert (sim["rtol"], sim["atol"]) == (MONTECARLO_RTOL["float64"],
-                                          MONTECARLO_RTOL["float64"] / 100)
+    assert sim["rtol"] == MONTECARLO_RTOL["float64"]
+    # the decimal that rtol / 100 reads as (1e-9 / 100 is 1.0000000000000001e-11)
+    assert sim["atol"] == pytest.approx(MONTECARLO_RTOL["float64"] / 100, rel=1e-15)
     assert study(overrides=("simulation.precision='float32'",))["rtol"] == \
         MONTECARLO_RTOL["float32"]
     sim = study(overrides=("simulation.rtol=1e-11",))
     assert (sim["rtol"], sim["atol"]) == (1e-11, 1e-13)
     path = tmp_path / "tolerance.toml"
-    path.write_text("[simulation]\nrtol = 1e-9\n")
-    assert study(config=str(path))["rtol"] == 1e-9
+    path.write_text("[simulation]\nrtol = 1e-7\n")
+    assert study(config=str(path))["rtol"] == 1e-7
 
 
 def test_a_trajectory_that_cannot_fit_in_memory_is_refused_before_any_work():

@@ -2,12 +2,14 @@
 torque limit of the independent reference loop against the JAX simulator.
 
 The 26-case checks are marked ``reference`` and left out of ``make test`` (their scipy
-references take ~25 min on 2 cores): ``make test-reference`` runs them.
+references take ~25 min on 2 cores, and the two tolerance tests' rounding copies of every
+case at three tolerances ~50 min): ``make test-reference`` runs them.
 
 The scipy references are cached in ``$FTSMC_REFERENCE_CACHE`` (default: a temporary directory
 per session; computing every method all 26 cases need takes ~25 min on 2 cores, so point it
 at a directory that persists, e.g. ``FTSMC_REFERENCE_CACHE=/tmp/ftsmc-refs``).
 """
+import dataclasses
 import functools
 
 import jax
@@ -73,7 +75,7 @@ def simulate(cases, extra=()):
             qs[stalled] = np.asarray(rerun.trajectory.outputs.q)
             fl[stalled] = lane_flags(rerun, "inaccurate", stalled.size)
             print(f"\n  recomputed by {fallback.config['simulation']['method']} (stalled): "
-                  + ", ".join(cases[idx[j]].name for j in stalled))
+                  + ", ".join(dict.fromkeys(cases[idx[j]].name for j in stalled)))
         for j, i in enumerate(idx):
             q[i], flags[i] = qs[j], bool(fl[j])
     return q, flags
@@ -174,6 +176,80 @@ def test_default_tolerance_within_target_or_flagged():
 #: 3e-12 on the smooth cases at any rtol <= 1e-10), where no tolerance can cut it further
 ROUNDING_FLOOR = 1e-11
 
+#: how many rounding-level copies of each case the tolerance tests run (q1(0) moved by 0,
+#: -1, +1, -2, ... units in the last place). Where the surface chatters about S = 0 the error
+#: at one tolerance is one draw from a wide spread: a copy's step sequence differs from the
+#: case's after a few kinks, and where the steps happen to fall about the crossings decides
+#: the error (07-paper at rtol 1e-9, twelve copies: 5.3e-11 to 7.4e-9 rad; one run's error
+#: also changes with its position in a batch). So a per-decade cut is judged on the copies'
+#: mean error and the bound on the worst copy (BENCHMARKS.md, "One run's error is one
+#: draw"). A few ulp of q1(0) move the solution itself far less than the references'
+#: disagreement (at rtol 1e-11 the copies of 07 spread over 2.6e-11 to 7.2e-11 rad, its gap
+#: 4.3e-11; of 15 over 5.4e-12 to 5.9e-12, its gap 6.5e-12).
+ROUNDING_COPIES = 8
+
+
+def rounding_copies(case, count=ROUNDING_COPIES):
+    """``count`` copies of ``case`` whose q1(0) differ by 0, -1, +1, -2, ... ulp."""
+    q1 = np.float64(case.q0[0])
+    copies = []
+    for k in range(count):
+        moved = q1
+        for _ in range((k + 1) // 2):
+            moved = np.nextafter(moved, -np.inf if k % 2 else np.inf)
+        copies.append(dataclasses.replace(case, q0=(float(moved), *case.q0[1:])))
+    return copies
+
+
+def _copy_errors(cases, extra=()):
+    """{case name: (max |q - q_ref| of each of its rounding copies that is not flagged, as
+    an array, or None without a reference; whether any copy is flagged ``inaccurate``)}: the
+    copies of every case run in the same batches (``simulate``)."""
+    copies = [c for case in cases for c in rounding_copies(case)]
+    refs = _judged(cases)
+    q, flags = simulate(copies, extra=extra)
+    out = {}
+    for i, case in enumerate(cases):
+        ref = refs[case.name]
+        block = range(i * ROUNDING_COPIES, (i + 1) * ROUNDING_COPIES)
+        errors = (None if ref is None else
+                  np.array([np.abs(q[j][:len(ref)] - ref).max() for j in block
+                            if not flags[j]]))
+        out[case.name] = (errors, any(flags[j] for j in block))
+    return out
+
+
+def _copies_at(rtol):
+    """``_copy_errors`` of every case at ``rtol`` (atol rtol / 100, as by default), run once
+    per decimal (10 x 10 x 1e-10 is not 1e-8, but reads as it)."""
+    return _copies_at_decimal(f"{rtol:g}")
+
+
+@functools.lru_cache(maxsize=None)
+def _copies_at_decimal(rtol):
+    errors = _copy_errors(all_cases(), extra=[f"simulation.rtol={rtol}"])
+    print(f"\nrtol {rtol}, the mean / worst of {ROUNDING_COPIES} rounding copies: " + ", ".join(
+        f"{k} " + ("no reference" if e is None else
+                   f"{e.mean():.1e} / {e.max():.1e}" if e.size else "all flagged")
+        + (" (inaccurate)" if f else "") for k, (e, f) in errors.items()))
+    return errors
+
+
+@pytest.mark.slow
+@pytest.mark.reference
+def test_study_tolerance_within_target_or_flagged():
+    """A Monte Carlo study's tolerance (``schema.MONTECARLO_RTOL``, looser than a single
+    run's): on every judged case each of its rounding copies is within 1e-5 rad of the
+    reference over 2 s, or that copy's run is flagged ``inaccurate``."""
+    from ftsmc_jax.schema import MONTECARLO_RTOL
+
+    errors = _copies_at(MONTECARLO_RTOL["float64"])
+    unjudged = [k for k, (e, _) in errors.items() if e is None]
+    bad = {k: e.max() for k, (e, _) in errors.items()
+           if e is not None and e.size and not e.max() <= TARGET}
+    assert len(unjudged) <= len(errors) * (1 - JUDGED_SHARE), f"too few judged: {unjudged}"
+    assert not bad, f"off by more than {TARGET} rad and not flagged inaccurate: {bad}"
+
 
 @pytest.mark.slow
 @pytest.mark.reference
@@ -186,6 +262,8 @@ def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
     default's error may exceed a fifth of the looser one by the gap. Such a case is judged
     one decade looser instead (100x to 10x the default), where its errors are larger; only
     a case that cannot show a 5x cut there either is left unjudged (a third of them may be).
+    A case's error at each tolerance is the mean over its rounding copies (``ROUNDING_COPIES``):
+    one run's error is one draw from a spread that reaches ~100x on the chattering cases.
     Below the default the sensitive case's error is ~1e-8 and no longer falls steadily: the
     rounding of 2 s of steps, amplified ~1e4 as the loop's own truncation error is (its value
     changes with a lane's position in a batch)."""
@@ -193,13 +271,13 @@ def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
 
     cases = all_cases()
     rtol = DEFAULT_RTOL["float64"]
-    runs = {rtol: _default_errors()}
+    runs = {}
     gaps = _gaps()
 
     def errors_at(r):
-        if r not in runs:
-            runs[r] = _errors(cases, extra=[f"simulation.rtol={r:g}"])
-            _show(f"rtol {r:g}", runs[r])
+        """{case name: (the mean error of its unflagged copies or None, any flagged)}."""
+        runs[r] = {k: (None if e is None or not e.size else float(e.mean()), f)
+                   for k, (e, f) in _copies_at(r).items()}
         return runs[r]
 
     def verdict(name, tight):
