@@ -276,8 +276,9 @@ def test_tightening_the_tolerance_tenfold_cuts_the_error_fivefold():
 
     def errors_at(r):
         """{case name: (the mean error of its unflagged copies or None, any flagged)}."""
-        runs[r] = {k: (None if e is None or not e.size else float(e.mean()), f)
-                   for k, (e, f) in _copies_at(r).items()}
+        if r not in runs:
+            runs[r] = {k: (None if e is None or not e.size else float(e.mean()), f)
+                       for k, (e, f) in _copies_at(r).items()}
         return runs[r]
 
     def verdict(name, tight):
