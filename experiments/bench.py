@@ -9,6 +9,7 @@ baselines measured in the same run, since the machines are shared and noisy.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import resource
 import statistics
 import subprocess
@@ -94,15 +95,38 @@ def _timed(fn, args, repeats):
     return statistics.median(times), compile_s, (out, compiled)
 
 
-def forward(precision, batch, steps, repeats):
+def _forward_run(setup):
     import jax
 
     from ftsmc_jax import make_simulator
 
+    return jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0))
+
+
+@functools.lru_cache(maxsize=None)
+def forward_program(precision, batch, steps):
+    """The forward pass's compiled program, its arguments, its step count and its compile
+    time, ``(program, args, n_steps, compile_s)``, compiled once per bench (``forward``
+    times it; ``interleaved_ratios`` times it in turn with another program)."""
+    import jax
+
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
-    run = jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0))
-    wall, compile_s, (_, compiled) = _timed(run, (setup.system, scenarios), repeats)
-    n = setup.grid.n_steps
+    args = (setup.system, scenarios)
+    start = time.perf_counter()
+    program = jax.jit(_forward_run(setup)).lower(*args).compile()
+    return program, args, setup.grid.n_steps, time.perf_counter() - start
+
+
+def forward(precision, batch, steps, repeats):
+    import jax
+
+    compiled, args, n, compile_s = forward_program(precision, batch, steps)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - start)
+    wall = statistics.median(times)
     hlo = compiled.as_text()
     return dict(name="forward", batch=batch, steps=n, precision=precision,
                 traj_steps_per_s=batch * n / wall, compile_s=compile_s, wall_s=wall,
@@ -122,10 +146,8 @@ def forward_on_cores(precision, batch, steps, repeats, workers):
     import jax
     import numpy as np
 
-    from ftsmc_jax import make_simulator
-
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
-    run = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
+    run = jax.jit(_forward_run(setup))
     edges = np.linspace(0, batch, min(workers, batch) + 1).astype(int)
     shares = [jax.tree_util.tree_map(lambda a, lo=lo, hi=hi: a[lo:hi], scenarios)
               for lo, hi in zip(edges[:-1], edges[1:])]
@@ -178,9 +200,36 @@ def value_and_grad(precision, batch, steps, repeats, strategy):
     # per step of each loop of the program (reverse mode: the forward one, then the backward)
     per_step = [dict(step_counts(hlo, batch, body), iterations=trips)
                 for body, trips in loops(hlo)]
+    # the ratio to the forward pass on the same scenarios, the two programs run in turn
+    ratios = interleaved_ratios([(compiled, (theta0,)),
+                                 forward_program(precision, batch, steps)[:2]], repeats)
     return dict(name="value_and_grad", strategy=strategy, batch=batch, steps=n,
                 precision=precision, traj_steps_per_s=batch * n / wall, compile_s=compile_s,
-                wall_s=wall, per_step_of_loops=per_step)
+                wall_s=wall, per_step_of_loops=per_step, time_vs_forward=ratios)
+
+
+def interleaved_ratios(calls, repeats, rounds=None) -> dict:
+    """The time of ``calls[0]`` against ``calls[1]`` (compiled programs and their arguments),
+    timed in turn: in each of ``rounds`` rounds (default ``max(3, 2 repeats)``) each runs once,
+    the order alternating; the ratio of each round, then the median and the range. Why: on
+    this machine the same program's time moves by up to 2x between minutes (measured: the
+    forward pass 1.03e6 then 4.5e5 traj-steps/s in one process, BENCHMARKS.md, optimisation
+    log 31), so two figures timed minutes apart give a ratio that is mostly the machine's; a
+    slow spell moves both calls of a round alike."""
+    import jax
+
+    rounds = rounds or max(3, 2 * repeats)
+    values = []
+    for r in range(rounds):
+        times = [0.0, 0.0]
+        for i in ((0, 1) if r % 2 == 0 else (1, 0)):
+            fn, args = calls[i]
+            start = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[i] = time.perf_counter() - start
+        values.append(times[0] / times[1])
+    return dict(median=statistics.median(values), low=min(values), high=max(values),
+                rounds=rounds)
 
 
 def baselines(batch, steps, repeats, one_at_a_time=4):
@@ -188,12 +237,10 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     import jax
     import numpy as np
 
-    from ftsmc_jax import make_simulator
-
     from .numpy_loop import NumpyLoop
 
     cfg, setup, scenarios, q0, dq0 = _setup("float64", steps, batch)
-    ours = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
+    ours = jax.jit(_forward_run(setup))
     q_ours = np.asarray(ours(setup.system, scenarios).final_state.q)
     loop = NumpyLoop(cfg)
     one_at_a_time = min(one_at_a_time, batch)
@@ -231,10 +278,8 @@ def memory_probe(steps, batch):
     import jax
 
     study.enable_precision()
-    from ftsmc_jax import make_simulator
-
     _, setup, scenarios, _, _ = _setup("float64", steps, batch)
-    run = jax.jit(jax.vmap(make_simulator(setup.grid, setup.metric_config), in_axes=(None, 0)))
+    run = jax.jit(_forward_run(setup))
     jax.block_until_ready(run(setup.system, scenarios))
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -273,6 +318,15 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
     from ftsmc_jax._machine import host_cores
 
     ref_batch = 4096 if 4096 in batches else max(batches)
+    precision_ratio = None
+    if len(precisions) == 2:
+        # float32 against float64, the two programs timed in turn (``interleaved_ratios``)
+        precision_ratio = interleaved_ratios(
+            [forward_program("float64", ref_batch, steps)[:2],
+             forward_program("float32", ref_batch, steps)[:2]], repeats)
+        log(f"forward batch {ref_batch}: float32 {precision_ratio['median']:.2f}x as fast "
+            f"as float64 (timed in turn, {precision_ratio['rounds']} rounds: "
+            f"{precision_ratio['low']:.2f}-{precision_ratio['high']:.2f})")
     if "float64" in precisions:
         r = forward_on_cores("float64", ref_batch, steps, repeats, host_cores())
         log(f"forward float64 batch {ref_batch} on {r['workers']} cores (a share per core): "
@@ -281,8 +335,10 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
     grads = []
     for strategy in ("reverse", "forward"):
         r = value_and_grad("float64", grad_batch, steps, repeats, strategy)
+        v = r["time_vs_forward"]
         log(f"value_and_grad {strategy:7s} batch {grad_batch}: {r['traj_steps_per_s']:.3g} "
-            f"traj-steps/s")
+            f"traj-steps/s; time per step {v['median']:.2f}x the forward pass's "
+            f"(timed in turn, {v['rounds']} rounds: {v['low']:.2f}-{v['high']:.2f})")
         grads.append(r)
     results += grads
     base_batch = min(1024, max(batches))
@@ -324,7 +380,12 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
         "forward_vs_numpy_vectorised": fwd / rate("numpy_vectorised"),
         "forward_vs_numpy_no_chart": fwd / rate("numpy_vectorised_no_chart"),
         "forward_vs_python_one_at_a_time": fwd / rate("python_one_at_a_time"),
-        "value_and_grad_time_per_step_vs_forward": fwd_grad_batch / best["traj_steps_per_s"],
+        # timed in turn with the forward pass (``interleaved_ratios``); the separate
+        # figures' ratio is kept beside it
+        "value_and_grad_time_per_step_vs_forward": best["time_vs_forward"]["median"],
+        "value_and_grad_time_per_step_vs_forward_range": [best["time_vs_forward"]["low"],
+                                                          best["time_vs_forward"]["high"]],
+        "value_and_grad_vs_forward_separate_runs": fwd_grad_batch / best["traj_steps_per_s"],
         "default_gradient": best["strategy"],
         "memory_4x_vs_1x": mem["ratio_4x_to_1x"],
         # how close the loop runs to the fastest possible program (1.0 = at the ceiling)
@@ -335,6 +396,9 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
             (rate("forward", ceiling_batch) or fwd)
             / ceilings["vectorised"]["traj_steps_per_s"]),
     }
+    if precision_ratio is not None:
+        ratios["float32_vs_float64"] = precision_ratio["median"]
+        ratios["float32_vs_float64_range"] = [precision_ratio["low"], precision_ratio["high"]]
     if on_cores is not None:
         # the batch split over the cores (one share per core), against the same baselines
         ratios["forward_on_cores_vs_forward"] = on_cores / fwd

@@ -67,11 +67,11 @@ def two_link_terms(arm: Arm, q, dq) -> ArmTerms:
     i1, i2 = arm.inertias[0], arm.inertias[1]
     g = arm.gravity
     if storing():
-        # The batched fixed-grid loop: the vectorised polynomial sincos (XLA's own sine is a
-        # scalar libm call per lane), both angles in one pass, q1 + q2 by angle addition,
-        # each value stored once (``_fusion``): M, C, G and J read them from several
-        # fusions, which would otherwise each recompute the polynomial (BENCHMARKS.md,
-        # optimisation log entry 21).
+        # The batched loops (the fixed grid, a study's lane queue): the vectorised polynomial
+        # sincos (XLA's own sine is a scalar libm call per lane), both angles in one pass,
+        # q1 + q2 by angle addition, each value stored once (``_fusion``): M, C, G and J
+        # read them from several fusions, which would otherwise each recompute the
+        # polynomial (BENCHMARKS.md, optimisation log entries 21 and 31).
         sc = materialize(jnp.stack(sincos(q)))
         s1, s2, c1, c2 = sc[0, 0], sc[0, 1], sc[1, 0], sc[1, 1]
         s12 = materialize(s1 * c2 + c1 * s2)

@@ -11,6 +11,13 @@ Each trajectory is computed by the same pieces (``adaptive.AdaptiveLoop``) as a 
 attempt for attempt. Which lane runs which scenario depends only on the queue and on the step
 counts of its trajectories, so the results are a function of the queue's contents alone (a
 study keeps its queues fixed by the number of scenarios, ``montecarlo``).
+
+The queue's program is traced with shared values stored once (``_fusion``), as the fixed
+grid's is: the arm's angles take the vectorised polynomial sincos, where a plain run of a few
+lanes keeps XLA's sine (44 -> 5 sine and 57 -> 5 cosine calls in one attempt's program). So a
+queued trajectory agrees with a plain run of the same scenario to rounding, not bit for bit.
+Measured (BENCHMARKS.md, optimisation log 31): one attempt of 64 lanes 4.88 -> 4.20 us, and
+``ftsmc montecarlo --n 256 --t-final 1`` simulated 1.015-1.19x faster in three pairs of runs.
 """
 from __future__ import annotations
 
@@ -19,6 +26,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._fusion import shared_values_stored
 from .adaptive import AdaptiveLoop
 
 
@@ -51,6 +59,10 @@ def queue_runner(loop: AdaptiveLoop, lanes: int):
     scenarios are run (the others' results are zeros); none at all costs no attempt."""
 
     def run(system, scenarios, count=None):
+        with shared_values_stored():     # at trace time: the module docstring says why
+            return _run(system, scenarios, count)
+
+    def _run(system, scenarios, count):
         size = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
         bound = jnp.int32(size) if count is None else jnp.minimum(count, size).astype(jnp.int32)
         start = jax.vmap(loop.start, in_axes=(None, 0))

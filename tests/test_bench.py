@@ -96,6 +96,15 @@ def test_bench_json_contract(bench_report):
         assert {"name", "batch", "steps", "precision", "traj_steps_per_s", "compile_s"} <= set(r)
         assert r["traj_steps_per_s"] > 0
     assert report["ratios"]["default_gradient"] in ("reverse", "forward")
+    # the gradient's cost is timed in turn with the forward pass: a median within its range,
+    # and a reverse pass that costs more than the forward one it contains
+    for r in report["results"]:
+        if r["name"] == "value_and_grad":
+            v = r["time_vs_forward"]
+            assert v["low"] <= v["median"] <= v["high"] and v["rounds"] >= 3
+    assert report["ratios"]["value_and_grad_time_per_step_vs_forward"] > 1
+    low, high = report["ratios"]["value_and_grad_time_per_step_vs_forward_range"]
+    assert low <= report["ratios"]["value_and_grad_time_per_step_vs_forward"] <= high
     for r in report["results"]:
         if "max_abs_diff_rad" in r:
             assert r["max_abs_diff_rad"] <= 1e-9

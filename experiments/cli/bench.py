@@ -28,5 +28,7 @@ def run(args) -> int:
         print(json.dumps(report))
     else:
         for k, v in report["ratios"].items():
+            if isinstance(v, list):
+                v = " - ".join(f"{x:.3g}" for x in v)
             print(f"{k}: {v if isinstance(v, str) else f'{v:.3g}'}")
     return 0
