@@ -15,8 +15,8 @@ at 64-4096 lanes, BENCHMARKS.md) but not for the few lanes of an error-controlle
 (~5-15 % slower for one trajectory), so it is switched on only while a caller traces under
 :func:`shared_values_stored` (the fixed-grid rollout does, and so does a study's queue of
 64 error-controlled lanes, 1.17x faster with it: ``lane_queue``); elsewhere
-:func:`materialize` is the identity. The switch is read when a function is traced, changes how XLA schedules
-the work and never a value.
+:func:`materialize` is the identity. The switch is read when a function is traced, changes
+how XLA schedules the work and never a value.
 """
 from __future__ import annotations
 

@@ -1,6 +1,8 @@
 """The lane queue (``ftsmc_jax.lane_queue``): scenarios streamed through fewer lanes than
 there are scenarios come back each in its own slot, as the plain per-trajectory loop computes
 them, including trajectories that stop on the step budget."""
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -20,16 +22,38 @@ MAX_STEPS = 480
 
 
 @pytest.fixture(scope="module")
-def runs():
+def programs():
+    """The plain loop's and the queue's compiled programs, their arguments and their
+    optimised HLO."""
     cfg = resolve_config(values={"simulation.t_final": 0.02,
                                  "simulation.max_steps": MAX_STEPS})
     setup = build_setup(cfg)
     dist = ScenarioDistribution.from_config(cfg)
     scenarios, _ = jax.vmap(lambda i: draw_scenario(dist, setup.system, 5, i))(
         jnp.arange(N, dtype=jnp.int32))
-    plain = jax.jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(setup.system, scenarios)
-    queued = jax.jit(queue_runner(adaptive_pieces(setup), LANES))(setup.system, scenarios)
-    return plain, queued
+    args = (setup.system, scenarios)
+    plain = jax.jit(jax.vmap(simulator(setup), in_axes=(None, 0))).lower(*args).compile()
+    queued = jax.jit(queue_runner(adaptive_pieces(setup), LANES)).lower(*args).compile()
+    return plain, queued, args
+
+
+@pytest.fixture(scope="module")
+def runs(programs):
+    plain, queued, args = programs
+    return plain(*args), queued(*args)
+
+
+def _trig_calls(program):
+    return sum(len(re.findall(rf" {op}\(", program.as_text())) for op in ("sine", "cosine"))
+
+
+def test_the_queue_stores_shared_values(programs):
+    # traced with shared values stored (ftsmc_jax._fusion): the arm's polynomial sincos
+    # instead of XLA's scalar sine per lane, whose calls fusion copies into every consumer
+    # (measured: 32 sine and cosine calls in the queue's program, 172 without the switch,
+    # against 137 in the plain loop's; the queue's attempt 1.16x faster for it)
+    plain, queued, _ = programs
+    assert 3 * _trig_calls(queued) < _trig_calls(plain)
 
 
 def test_every_scenario_comes_back_in_its_own_slot(runs):
