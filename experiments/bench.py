@@ -87,12 +87,20 @@ def _timed(fn, args, repeats):
     start = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
+    wall, out = _median_time(compiled, args, repeats)
+    return wall, compile_s, (out, compiled)
+
+
+def _median_time(compiled, args, repeats):
+    """The median wall time of ``repeats`` calls of a compiled program, and its output."""
+    import jax
+
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - start)
-    return statistics.median(times), compile_s, (out, compiled)
+    return statistics.median(times), out
 
 
 def _forward_run(setup):
@@ -118,15 +126,8 @@ def forward_program(precision, batch, steps):
 
 
 def forward(precision, batch, steps, repeats):
-    import jax
-
     compiled, args, n, compile_s = forward_program(precision, batch, steps)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        times.append(time.perf_counter() - start)
-    wall = statistics.median(times)
+    wall, _ = _median_time(compiled, args, repeats)
     hlo = compiled.as_text()
     return dict(name="forward", batch=batch, steps=n, precision=precision,
                 traj_steps_per_s=batch * n / wall, compile_s=compile_s, wall_s=wall,
@@ -208,9 +209,9 @@ def value_and_grad(precision, batch, steps, repeats, strategy):
                 wall_s=wall, per_step_of_loops=per_step, time_vs_forward=ratios)
 
 
-def interleaved_ratios(calls, repeats, rounds=None) -> dict:
+def interleaved_ratios(calls, repeats) -> dict:
     """The time of ``calls[0]`` against ``calls[1]`` (compiled programs and their arguments),
-    timed in turn: in each of ``rounds`` rounds (default ``max(3, 2 repeats)``) each runs once,
+    timed in turn: in each of ``max(3, 2 repeats)`` rounds each runs once,
     the order alternating; the ratio of each round, then the median and the range. Why: on
     this machine the same program's time moves by up to 2x between minutes (measured: the
     forward pass 1.03e6 then 4.5e5 traj-steps/s in one process, BENCHMARKS.md, optimisation
@@ -218,7 +219,7 @@ def interleaved_ratios(calls, repeats, rounds=None) -> dict:
     slow spell moves both calls of a round alike."""
     import jax
 
-    rounds = rounds or max(3, 2 * repeats)
+    rounds = max(3, 2 * repeats)
     values = []
     for r in range(rounds):
         times = [0.0, 0.0]

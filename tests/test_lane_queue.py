@@ -1,8 +1,6 @@
 """The lane queue (``ftsmc_jax.lane_queue``): scenarios streamed through fewer lanes than
 there are scenarios come back each in its own slot, as the plain per-trajectory loop computes
 them, including trajectories that stop on the step budget."""
-import re
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,7 +42,8 @@ def runs(programs):
 
 
 def _trig_calls(program):
-    return sum(len(re.findall(rf" {op}\(", program.as_text())) for op in ("sine", "cosine"))
+    text = program.as_text()
+    return sum(text.count(f" {op}(") for op in ("sine", "cosine"))
 
 
 def test_the_queue_stores_shared_values(programs):
