@@ -52,7 +52,9 @@ DEFAULT_RTOL = {"float64": 1e-10, "float32": 1e-5}
 #: rad in each of 8 rounding-level copies (a single run's error is one draw from a spread of
 #: up to ~100x: at 1e-8 the sensitive case's copies reached 1.001e-5, and 8.0e-5 in twelve
 #: other copies; at 1e-9 48 copies stayed within 2.1e-6). Its cost: BENCHMARKS.md, "One run's
-#: error is one draw"; tests/test_reference_accuracy.py checks it.
+#: error is one draw"; tests/test_reference_accuracy.py checks it. Two scenarios in 10^4 of
+#: the default study are held by no tolerance a study can afford (docs/model.md,
+#: "Error-controlled integration": they amplify a perturbation ~1e6-fold near e = 0).
 MONTECARLO_RTOL = {"float64": 1e-9, "float32": 1e-5}
 
 

@@ -2,9 +2,10 @@
 
 26 cases of the proposed law (``ftsmc-rbf``) over 2 s: 24 seeded random ones (cases 0-7 paper
 gains, 8-15 other gains, 16-23 the 50 N m torque limit with the paper's gains) and two named
-sensitive ones. Each case gives the ftsmc_jax configuration overrides (:meth:`Case.overrides`)
-and the keyword arguments of the independent NumPy loop (:meth:`Case.reference_kwargs`, for
-``reference_loop.make_rhs``).
+sensitive ones; and, apart from them, two scenarios of the default Monte Carlo study with
+their drawn multisine forces (``STUDY_OUTLIERS``). Each case gives the ftsmc_jax
+configuration overrides (:meth:`Case.overrides`) and the keyword arguments of the
+independent NumPy loop (:meth:`Case.reference_kwargs`, for ``reference_loop.make_rhs``).
 
 :func:`reference_solution` integrates a case with scipy on the NumPy loop and returns q at
 t = 0, 1 ms, ..., t_final. Results are cached as .npz files in ``$FTSMC_REFERENCE_CACHE``
@@ -105,7 +106,10 @@ class Case:
     """One accuracy case: initial state, plant errors (dM, dC, dG), paper-shape force amplitude
     ``A`` (N), optional gains (``None``: the paper's; else a tuple of (name, value) pairs with
     the config's names k1..k5 (per joint), alpha1, beta1, alpha2, beta2), torque limit (N m,
-    0 = none), horizon."""
+    0 = none), horizon. ``force_terms`` (None: the paper's shape): a study's multisine, per
+    axis a tuple of ``(a, w, p)`` sine terms (N, rad/s, rad; ``force`` is then their
+    amplitude ``A`` as the study drew it), set on the simulator's scenario by the tests
+    (:meth:`force_arrays`); a configuration cannot name a drawn force."""
 
     name: str
     q0: tuple
@@ -116,6 +120,7 @@ class Case:
     torque_limit: float = 0.0
     t_final: float = HORIZON
     controller: str = "ftsmc-rbf"
+    force_terms: tuple | None = None
 
     @property
     def gain_dict(self) -> dict:
@@ -125,7 +130,16 @@ class Case:
     def structure(self) -> tuple:
         """What fixes the simulator's compiled program: cases with equal structure batch
         together (they differ only in array values)."""
-        return (self.controller, self.torque_limit > 0, self.t_final)
+        return (self.controller, self.torque_limit > 0, self.t_final,
+                None if self.force_terms is None else len(self.force_terms[0]))
+
+    def force_arrays(self) -> dict | None:
+        """``amplitude``, ``frequency``, ``phase``: (2, K) arrays of ``force_terms`` (the
+        fields of the simulator's ``ForceParams``), None for the paper's shape."""
+        if self.force_terms is None:
+            return None
+        return {name: np.array([[term[j] for term in axis] for axis in self.force_terms])
+                for j, name in enumerate(("amplitude", "frequency", "phase"))}
 
     def overrides(self) -> list[str]:
         """``--set`` style overrides of the ftsmc_jax configuration."""
@@ -135,8 +149,13 @@ class Case:
                f"initial.q={_vec(self.q0)}", f"initial.dq={_vec(self.dq0)}",
                f"plant.mass_error={_fmt(dM)}", f"plant.coriolis_error={_fmt(dC)}",
                f"plant.gravity_error={_fmt(dG)}",
-               'disturbance.kind="paper"', f"disturbance.amplitude={_fmt(self.force)}",
+               f"disturbance.amplitude={_fmt(self.force)}",
                f"controller.torque_limit={_fmt(self.torque_limit)}"]
+        if self.force_terms is None:
+            out.append('disturbance.kind="paper"')
+        else:    # the drawn terms replace the configured multisine's (force_arrays)
+            out += ['disturbance.kind="multisine"',
+                    f"disturbance.components={len(self.force_terms[0])}"]
         for k, v in self.gain_dict.items():
             out.append(f"controller.{k}=" + (_vec(v) if k in GAIN_KEYS else _fmt(v)))
         return out
@@ -144,7 +163,8 @@ class Case:
     def reference_kwargs(self) -> dict:
         """Keyword arguments of ``reference_loop.make_rhs``."""
         kw = dict(controller=self.controller, err=tuple(float(x) for x in self.errors),
-                  A=float(self.force), torque_limit=float(self.torque_limit))
+                  A=float(self.force), torque_limit=float(self.torque_limit),
+                  force_terms=self.force_terms)
         g = self.gain_dict
         for k in GAIN_KEYS:
             if k in g:
@@ -177,7 +197,10 @@ class Case:
 
     def key(self, method: str) -> str:
         """Cache key: the case's values, the method and its settings, the loop's source."""
-        blob = json.dumps({"case": dataclasses.asdict(self), "method": method,
+        case = dataclasses.asdict(self)
+        if case["force_terms"] is None:     # the keys cached before the field existed
+            del case["force_terms"]
+        blob = json.dumps({"case": case, "method": method,
                            "settings": METHODS[method], "loop": _loop_source_hash()},
                           sort_keys=True, default=list)
         return hashlib.sha256(blob.encode()).hexdigest()[:20]
@@ -228,6 +251,59 @@ SENSITIVE = Case(name="sensitive", q0=(-0.5, 0.8), dq0=(1.0, -0.5), force=5.0)
 TORQUE_LIMITED = Case(name="torque-limited", q0=(0.2, 0.2), dq0=(0.1, -0.1), force=0.5,
                       torque_limit=TORQUE_LIMIT)
 EXTRA_CASES = [SENSITIVE, TORQUE_LIMITED]
+#: the two scenarios of the default Monte Carlo study (seed 0, 10^4 scenarios over 2 s, each
+#: with its drawn multisine force) whose metrics moved by more than 1e-5 rad between the
+#: study at rtol 1e-9 and at 1e-10. In both, joint 2's error hovers within ~1e-5 rad of zero,
+#: where sig(e)^a1 of (8) is not Lipschitz, and at one near-graze of zero (9829: t ~ 0.68 s;
+#: 8410: t ~ 1.33 s) the loop amplifies a perturbation 1e3- to 1e6-fold within a few ms. So
+#: their rounding-level copies end far apart: 9829 at rtol 1e-9 1.5e-5 to 1.0e-4 rad from the
+#: simulator at rtol 1e-12 (1e-10: 1.1e-6 to 4.2e-6); 8410 at 1e-9 3.7e-5 to 2.5e-4, at 1e-10
+#: still 7.1e-6 to 2.6e-4 (four copies of eight on another branch), at 1e-11 its eight
+#: copies 1.9e-5 apart, at 1e-12 1.9e-6 (BENCHMARKS.md, optimisation log 32). Not in
+#: ``all_cases``: no tolerance a study can afford holds them, and nothing flags them yet
+#: (tests/test_reference_accuracy.py holds them to that, as an expected failure).
+STUDY_OUTLIERS = [
+    Case(name="study-9829", q0=(-0.23194400801893933, 0.11509669706120727),
+         dq0=(0.2395448680827666, -0.19805531744369814), force=0.6190229840367782,
+         errors=(0.14073188909624018, 0.17824908102471992, 0.18968268576978603),
+         force_terms=(
+             ((0.11445257314158219, 2.2292241390730836, 1.991062896299611),
+              (0.0829732169392663, 1.1089419382658057, 5.178894360095232),
+              (0.06932162902011041, 15.956205451018832, 5.813806970505603),
+              (0.06673080546059448, 21.535225916010823, 1.4240629223185464),
+              (0.12393061816425685, 15.290520057780986, 2.6243905047406644),
+              (0.005918980094095138, 0.8669582981436351, 0.721742768201209),
+              (0.011680312795864503, 22.84671583757702, 1.053483067191712),
+              (0.1440148484210084, 1.0102385509737293, 2.4222818519278952)),
+             ((0.11988259448747958, 2.6201808838071896, 0.7808339020003456),
+              (0.08363205533974312, 1.2187316996934927, 4.619607380558153),
+              (0.10432567372670903, 13.452997511342627, 2.3473057784199307),
+              (0.10950255977984762, 5.865465282689097, 5.975521791703806),
+              (0.10318067002734349, 5.332315009541713, 0.5619828241118715),
+              (0.04403547394956444, 0.926578424878354, 5.328511325843178),
+              (0.02437712843016473, 1.6526899804803277, 3.8144085992759345),
+              (0.030086828295926318, 10.178328624614615, 3.0294088815370146)))),
+    Case(name="study-8410", q0=(-0.04160264495975516, 0.2525502240341422),
+         dq0=(0.07639384865983342, 0.13620842734682115), force=0.11435518941672673,
+         errors=(0.08581572694578439, 0.1611720530815256, 0.3106163543176865),
+         force_terms=(
+             ((0.019883934328453885, 11.582129191936803, 1.50863874379117),
+              (0.01612488475309207, 11.604313139388863, 2.3875965422865506),
+              (0.014776562507513642, 1.5606785787775848, 2.085360579566627),
+              (0.013807302729288918, 7.100270545517628, 4.520055659991203),
+              (0.010555949150707417, 12.628516602861884, 3.0785082137341253),
+              (0.003159088592939235, 1.5480919999458347, 3.8092391461662967),
+              (0.019046831961130186, 1.1691751174173803, 2.6602636243486364),
+              (0.017000635393601377, 2.0929007556432904, 0.9088364607263053)),
+             ((0.015110572737064181, 12.634542335518933, 1.9481810035727487),
+              (0.023967736149881038, 1.0676208887450183, 0.8903948518515425),
+              (0.008917894678547467, 4.132313221792176, 1.0387533886111588),
+              (0.019906354262498826, 6.4228003404786, 3.284880792670031),
+              (0.015622441256161069, 10.49752215064377, 0.78023174224013),
+              (0.005929816728877545, 6.300649746678981, 5.7119388838469565),
+              (0.018855629672974134, 1.1304369318288805, 0.486889631049068),
+              (0.006044743930722464, 1.887648153818405, 2.661422853618863)))),
+]
 
 
 def all_cases() -> list[Case]:

@@ -4,7 +4,9 @@
 State vector: [q (2), dq (2), z (2), W (nodes x 2, row-major)].
 
 Parameters (``make_rhs`` keyword overrides of ``PAPER``): arm ``m``, ``l``, ``g``; plant errors
-``err = (dM, dC, dG)``; force amplitude ``A`` (paper shape ``A [sin t, cos t]`` N); per-joint
+``err = (dM, dC, dG)``; force amplitude ``A`` (paper shape ``A [sin t, cos t]`` N), or
+``force_terms``: per axis (x, y) a tuple of sine terms ``(a, w, p)``, ``f = sum a sin(w t +
+p)`` (N, rad/s, rad; a study's multisine, docs/model.md §3); per-joint
 gains ``k1..k5`` and exponents ``a1, b1, a2, b2``; network and filter; the comparison law's
 ``nt_*``; and the actuator limit ``torque_limit`` (N m, 0 = none): each joint's commanded
 torque is clipped to [-L, L] before the plant, in plain joint coordinates. The singular term
@@ -29,7 +31,7 @@ import numpy as np
 PAPER = dict(m=(2.0, 0.85), l=(0.35, 0.31), g=9.81, err=(0.2, 0.2, 0.2), A=0.5,
              k1=(50.0, 20.0), k2=(10.0, 20.0), k3=(10.0, 20.0), k4=(15.0, 50.0),
              k5=(15.0, 50.0), a1=0.8, b1=1.2, a2=0.5, b2=5.0, nodes=16, width=1.5,
-             c=(-1.5, 1.5), gamma=10.0, sigma=0.05, tf=1e-3, torque_limit=0.0,
+             c=(-1.5, 1.5), gamma=10.0, sigma=0.05, tf=1e-3, torque_limit=0.0, force_terms=None,
              nt_beta=1.0, nt_p=5.0, nt_q=3.0, nt_K=(50.0, 50.0), nt_phi=0.002)
 
 
@@ -87,6 +89,12 @@ def make_rhs(controller="ftsmc-rbf", chart=False, **over):
 
     sig = _sig
     gamma = 1.0 / (1.0 + dM)
+    terms = p["force_terms"]
+
+    def force(t):
+        if terms is None:
+            return p["A"] * math.sin(t), p["A"] * math.cos(t)
+        return tuple(sum(a * math.sin(w * t + ph) for a, w, ph in axis) for axis in terms)
 
     def abspow(x, a):
         return abs(x) ** a if x != 0 else 0.0
@@ -116,7 +124,7 @@ def make_rhs(controller="ftsmc-rbf", chart=False, **over):
         s1, s12 = math.sin(q1), math.sin(q1 + q2)
         g1 = (m1 * lc1 + m2 * l1) * g * c1 + m2 * lc2 * g * c12
         g2 = m2 * lc2 * g * c12
-        fx, fy = p["A"] * math.sin(t), p["A"] * math.cos(t)
+        fx, fy = force(t)
         jtf1 = (-l1 * s1 - l2 * s12) * fx + (l1 * c1 + l2 * c12) * fy
         jtf2 = -l2 * s12 * fx + l2 * c12 * fy
         acc1, acc2 = (dq1 - z1) / p["tf"], (dq2 - z2) / p["tf"]

@@ -16,8 +16,8 @@ import jax
 import numpy as np
 import pytest
 
-from accuracy_cases import (METHOD_ORDER, PRIMARY, TORQUE_LIMIT, Case, all_cases,
-                            judged_samples, reference_pair, reference_solution,
+from accuracy_cases import (METHOD_ORDER, PRIMARY, STUDY_OUTLIERS, TORQUE_LIMIT, Case,
+                            all_cases, judged_samples, reference_pair, reference_solution,
                             references_with_fallback)
 from ftsmc_jax import build_setup, make_simulator, resolve_config, stack_scenarios
 
@@ -45,6 +45,17 @@ def lane_flags(result, name, count):
     return np.zeros(count, bool)
 
 
+def with_drawn_force(scenario, case):
+    """``scenario`` with the case's drawn multisine terms (``Case.force_terms``), which no
+    configuration names, in place of the configured force's."""
+    arrays = case.force_arrays()
+    if arrays is None:
+        return scenario
+    force = scenario.force
+    return scenario.replace(force=force.replace(
+        **{k: np.asarray(v, np.asarray(force.amplitude).dtype) for k, v in arrays.items()}))
+
+
 def simulate(cases, extra=()):
     """q (N, 2) at the 1 ms samples and the ``inaccurate`` flag of every case, run as one
     vmapped batch per structure (same controller, torque limit on/off and horizon: the cases
@@ -62,7 +73,8 @@ def simulate(cases, extra=()):
         s0 = setups[0]
         run = jax.jit(jax.vmap(make_run(s0), in_axes=(0, 0)))
         systems = jax.tree_util.tree_map(lambda *a: np.stack(a), *[s.system for s in setups])
-        scenarios = stack_scenarios([s.scenario for s in setups])
+        scenarios = stack_scenarios([with_drawn_force(s.scenario, cases[i])
+                                     for s, i in zip(setups, idx)])
         result = run(systems, scenarios)
         qs = np.array(result.trajectory.outputs.q)
         fl = np.array(lane_flags(result, "inaccurate", len(idx)))
@@ -249,6 +261,39 @@ def test_study_tolerance_within_target_or_flagged():
            if e is not None and e.size and not e.max() <= TARGET}
     assert len(unjudged) <= len(errors) * (1 - JUDGED_SHARE), f"too few judged: {unjudged}"
     assert not bad, f"off by more than {TARGET} rad and not flagged inaccurate: {bad}"
+
+
+#: two trajectories whose starts differ by a few ulp and whose solutions differ by at most
+#: ~2e-6 rad (study-8410's copies at rtol 1e-12, the worst measured), integrated further apart
+#: than twice the target plus that: one of them is off by more than the target
+COPY_SPREAD_LIMIT = 2 * TARGET + 2e-6
+
+
+@pytest.mark.slow
+@pytest.mark.reference
+@pytest.mark.xfail(strict=True, reason="a study's tolerance does not hold the study outliers "
+                   "(accuracy_cases.STUDY_OUTLIERS) and nothing flags them yet")
+def test_study_outliers_copies_agree_at_the_study_tolerance():
+    """Judged without a reference: at a Monte Carlo study's tolerance the rounding copies of
+    each study outlier end within ``COPY_SPREAD_LIMIT`` of each other (else one copy is off
+    by more than 1e-5 rad), or a copy is flagged ``inaccurate``. Fails today: at rtol 1e-9
+    the copies of study-9829 spread over ~1e-4 rad and those of study-8410 over ~2e-4, none
+    flagged; strict, so that a fix (flagging, or a tolerance that holds them) must say so."""
+    from ftsmc_jax.schema import MONTECARLO_RTOL
+
+    copies = [c for case in STUDY_OUTLIERS for c in rounding_copies(case)]
+    q, flags = simulate(copies, extra=[f"simulation.rtol={MONTECARLO_RTOL['float64']:g}"])
+    spread = {}
+    for i, case in enumerate(STUDY_OUTLIERS):
+        block = range(i * ROUNDING_COPIES, (i + 1) * ROUNDING_COPIES)
+        qs = np.stack([q[j] for j in block])
+        spread[case.name] = (float(np.abs(qs[:, None] - qs[None]).max()),
+                             any(flags[j] for j in block))
+    print("\nstudy outliers, the largest distance between two rounding copies (rad): "
+          + ", ".join(f"{k} {d:.1e}" + (" (flagged)" if f else "")
+                      for k, (d, f) in spread.items()))
+    bad = {k: d for k, (d, f) in spread.items() if not (d <= COPY_SPREAD_LIMIT or f)}
+    assert not bad, f"copies further apart than {COPY_SPREAD_LIMIT} rad, none flagged: {bad}"
 
 
 @pytest.mark.slow
