@@ -1,5 +1,6 @@
-"""The simulator against scipy on the 26 accuracy cases (tests/accuracy_cases.py), and the
-torque limit of the independent reference loop against the JAX simulator.
+"""The simulator against scipy on the 26 accuracy cases (tests/accuracy_cases.py), the
+torque limit and the study outliers' drawn forces of the independent reference loop against
+the JAX simulator, and the study outliers' rounding copies (an expected failure).
 
 The 26-case checks are marked ``reference`` and left out of ``make test`` (their scipy
 references take ~25 min on 2 cores, and the two tolerance tests' rounding copies of every
@@ -493,3 +494,32 @@ def test_a_step_across_a_reaching_instant_ends_at_it():
     err = float(np.abs(np.asarray(result.final_state.dq) - ref["dq"][-1]).max())
     print(f"\nvelocity error at 5 ms across the S2 crossing, rtol 1e-10: {err:.1e} rad/s")
     assert err <= 2e-8
+
+
+# ------------------------------------------------------------------ the study's outliers
+def test_study_outliers_are_the_study_scenarios_and_their_forces_match_the_reference():
+    """Each of ``STUDY_OUTLIERS`` is the default study's scenario of its number (seed 0, as
+    drawn now), and the reference loop's drawn multisine (``force_terms``) is the simulator's:
+    over 0.3 s, before either trajectory's sensitive moment, the simulator at its default
+    tolerance is within 1e-8 rad of scipy (measured: 1.8e-12 and 1.9e-13; with the
+    configuration's own multisine draw in place of the case's, 1.7e-4 and 4.7e-5)."""
+    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+
+    cfg = resolve_config(overrides=["simulation.t_final=2.0"])
+    setup = build_setup(cfg)
+    dist = ScenarioDistribution.from_config(cfg)
+    for case in STUDY_OUTLIERS:
+        drawn, draw = draw_scenario(dist, setup.system, 0, int(case.name.split("-")[1]))
+        np.testing.assert_array_equal(np.asarray(drawn.q0), case.q0)
+        np.testing.assert_array_equal(np.asarray(drawn.dq0), case.dq0)
+        errors = drawn.errors
+        assert (float(errors.mass), float(errors.coriolis), float(errors.gravity)) == case.errors
+        assert float(draw.force_amplitude) == case.force
+        for name, value in case.force_arrays().items():
+            np.testing.assert_array_equal(np.asarray(getattr(drawn.force, name)), value)
+    short = [dataclasses.replace(c, t_final=0.3) for c in STUDY_OUTLIERS]
+    q, flags = simulate(short)
+    errs = {c.name: float(np.abs(qc - reference_solution(c, PRIMARY)).max())
+            for c, qc in zip(short, q)}
+    print(f"\nstudy outliers over 0.3 s, default tolerance vs scipy: {errs}")
+    assert not any(flags) and all(e <= 1e-8 for e in errs.values()), errs
