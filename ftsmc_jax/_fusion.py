@@ -17,6 +17,13 @@ at 64-4096 lanes, BENCHMARKS.md) but not for the few lanes of an error-controlle
 64 error-controlled lanes, 1.17x faster with it: ``lane_queue``); elsewhere
 :func:`materialize` is the identity. The switch is read when a function is traced, changes
 how XLA schedules the work and never a value.
+
+A second switch, ``time_per_lane``, tells the functions of time whether each lane has its own
+time (a study's queue: every lane is at its own step) or the lanes share one (the fixed grid).
+With a shared time the reference is one value per step for the whole batch and XLA's own sine
+costs nothing worth saving; per lane it is a scalar libm call per lane and stage, so the
+reference takes the vectorised polynomial there (``reference.reference``). This switch does
+change values, by rounding: the polynomial and libm differ in the last bit.
 """
 from __future__ import annotations
 
@@ -26,21 +33,30 @@ import contextvars
 import jax
 
 _STORED = contextvars.ContextVar("ftsmc_shared_values_stored", default=False)
+_TIME_PER_LANE = contextvars.ContextVar("ftsmc_time_per_lane", default=False)
 
 
 @contextlib.contextmanager
-def shared_values_stored(on: bool = True):
-    """Within this context (at trace time), :func:`materialize` stores its values."""
+def shared_values_stored(on: bool = True, *, time_per_lane: bool = False):
+    """Within this context (at trace time), :func:`materialize` stores its values;
+    ``time_per_lane``: the traced lanes each have their own time (module docstring)."""
     token = _STORED.set(on)
+    lanes = _TIME_PER_LANE.set(on and time_per_lane)
     try:
         yield
     finally:
+        _TIME_PER_LANE.reset(lanes)
         _STORED.reset(token)
 
 
 def storing() -> bool:
     """Whether values are being stored (callers that pick an implementation by it)."""
     return _STORED.get()
+
+
+def time_per_lane() -> bool:
+    """Whether the lanes being traced each have their own time (:func:`shared_values_stored`)."""
+    return _TIME_PER_LANE.get()
 
 
 def materialize(x):

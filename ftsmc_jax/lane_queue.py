@@ -13,11 +13,13 @@ counts of its trajectories, so the results are a function of the queue's content
 study keeps its queues fixed by the number of scenarios, ``montecarlo``).
 
 The queue's program is traced with shared values stored once (``_fusion``), as the fixed
-grid's is: the arm's angles take the vectorised polynomial sincos, where a plain run of a few
-lanes keeps XLA's sine (44 -> 5 sine and 57 -> 5 cosine calls in one attempt's program). So a
-queued trajectory agrees with a plain run of the same scenario to rounding, not bit for bit.
-Measured (BENCHMARKS.md, optimisation log 31): one attempt of 64 lanes 4.88 -> 4.20 us, and
-``ftsmc montecarlo --n 256 --t-final 1`` simulated 1.015-1.19x faster in three pairs of runs.
+grid's is, and with each lane at its own time: the arm's angles and the reference take the
+vectorised polynomial sincos in float64, where a plain run of a few lanes keeps XLA's sine
+(one attempt's program: 44 sine and 57 cosine calls, none now). So a queued trajectory agrees
+with a plain run of the same scenario to rounding, not bit for bit. Measured (BENCHMARKS.md,
+optimisation log 31 and 33): one attempt of 64 lanes 4.88 -> 4.20 us for the arm's, and
+1.16x faster again for the reference's; ``ftsmc montecarlo --n 2048 --t-final 2``
+simulated 1.10x faster for the reference's.
 """
 from __future__ import annotations
 
@@ -59,7 +61,8 @@ def queue_runner(loop: AdaptiveLoop, lanes: int):
     scenarios are run (the others' results are zeros); none at all costs no attempt."""
 
     def run(system, scenarios, count=None):
-        with shared_values_stored():     # at trace time: the module docstring says why
+        # at trace time: the module docstring says why
+        with shared_values_stored(time_per_lane=True):
             return _run(system, scenarios, count)
 
     def _run(system, scenarios, count):

@@ -14,7 +14,8 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ._fusion import materialize
+from ._fastmath import sincos
+from ._fusion import materialize, time_per_lane
 from ._pytree import pytree_dataclass
 
 
@@ -41,7 +42,16 @@ def paper_reference(dtype=jnp.float64) -> Reference:
 def reference(ref: Reference, t):
     """(q_d, q_d', q_d'') at time t, each (n,)."""
     arg = ref.frequency * t + ref.phase
-    s, c = jnp.sin(arg), jnp.cos(arg)
+    if time_per_lane() and arg.dtype == jnp.float64:
+        # Each lane at its own time (a study's queue): XLA's sine is a scalar libm call per
+        # lane and stage, the vectorised polynomial is not (exact to |arg| = 1e9 rad; float32
+        # keeps XLA's, as the force does, its polynomial's limit being 1e5 rad). Stored once,
+        # as the arm's angles are, so fusion does not copy the polynomial into each reader.
+        # Measured (BENCHMARKS.md, optimisation log 33): one attempt of 64 lanes 1.16x faster.
+        both = materialize(jnp.stack(sincos(arg)))
+        s, c = both[0], both[1]
+    else:
+        s, c = jnp.sin(arg), jnp.cos(arg)
     stepped = jnp.where(t >= ref.step_time, ref.step_size, jnp.zeros_like(ref.step_size))
     qd = ref.offset + ref.amplitude * s + stepped
     dqd = ref.amplitude * ref.frequency * c

@@ -63,3 +63,32 @@ def test_the_arm_terms_agree_with_values_stored_or_not():
     plain, fast = jax.jit(run)(q, dq), jax.jit(stored(run))(q, dq)
     for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(fast)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=4e-15)
+
+
+def test_the_reference_takes_the_polynomial_only_where_each_lane_has_its_own_time():
+    # each lane at its own time (a study's queue): the polynomial sincos, no libm call; a
+    # shared time (the fixed grid) or float32: XLA's sine, the same program as without the
+    # switch. The values agree to rounding either way, far from t = 0 as well.
+    from ftsmc_jax.reference import paper_reference, reference
+
+    def per_lane(dtype, **switch):
+        ref = paper_reference(dtype)
+
+        def run(t):
+            with shared_values_stored(**switch):
+                return jax.vmap(lambda s: reference(ref, s))(t)
+        return jax.jit(run)
+
+    t = jnp.asarray(np.random.default_rng(2).uniform(0, 1e5, 512))
+    plain, fast = per_lane(jnp.float64), per_lane(jnp.float64, time_per_lane=True)
+    for a, b in zip(plain(t), fast(t)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=0, atol=1e-16)
+
+    def libm_calls(f, x):
+        text = f.lower(x).compile().as_text()
+        return text.count(" sine(") + text.count(" cosine("), text.count(TWO_OVER_PI)
+
+    assert libm_calls(fast, t) == (0, 1)
+    assert libm_calls(plain, t)[0] > 0
+    t32 = t.astype(jnp.float32)
+    assert libm_calls(per_lane(jnp.float32, time_per_lane=True), t32)[0] > 0

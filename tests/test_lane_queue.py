@@ -47,12 +47,14 @@ def _trig_calls(program):
 
 
 def test_the_queue_stores_shared_values(programs):
-    # traced with shared values stored (ftsmc_jax._fusion): the arm's polynomial sincos
-    # instead of XLA's scalar sine per lane, whose calls fusion copies into every consumer
-    # (measured: 32 sine and cosine calls in the queue's program, 172 without the switch,
-    # against 137 in the plain loop's; the queue's attempt 1.16x faster for it)
+    # traced with shared values stored and each lane at its own time (ftsmc_jax._fusion):
+    # the arm's and the reference's polynomial sincos instead of XLA's scalar sine per lane,
+    # whose calls fusion copies into every consumer (measured: 172 sine and cosine calls in
+    # the queue's program without the switch, 32 with the arm's polynomial only, none with
+    # the reference's too; the queue's attempt 1.16x and then 1.16x again faster for them)
     plain, queued, _ = programs
-    assert 3 * _trig_calls(queued) < _trig_calls(plain)
+    assert _trig_calls(plain) > 0
+    assert _trig_calls(queued) == 0
 
 
 def test_every_scenario_comes_back_in_its_own_slot(runs):
