@@ -10,6 +10,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
+
+from ._fastmath import SINCOS_LIMIT
 from ._machine import format_bytes, memory_bytes
 from .closed_loop import Outputs
 from .config_keys import (ABOVE_ONE, CHOICE, DERIVED, INTEGER, LIST, MODEL_ERROR, NONNEGATIVE,
@@ -85,6 +88,26 @@ def _check_tolerance(cfg):
             and sim["rtol"] < FLOAT32_RTOL):
         raise ConfigError(f"simulation.rtol: {sim['rtol']:g} is below what float32 resolves; "
                           f"use >= {FLOAT32_RTOL:g} with simulation.precision = float32")
+
+
+def _check_sine_range(cfg):
+    """In float64 the loop's sines of time (the multisine force's everywhere, the reference's
+    in a study's lanes) come from ``_fastmath.sincos``, exact to |x| = 1e9 rad and NaN beyond:
+    over the horizon their arguments must stay inside, or every trajectory would diverge."""
+    sim = cfg["simulation"]
+    if sim["precision"] != "float64":
+        return
+    limit, t = SINCOS_LIMIT[np.dtype(np.float64)], sim["t_final"]
+    ref = cfg["reference"]
+    reach = max(w * t + abs(p) for w, p in zip(ref["frequency"], ref["phase"]))
+    if reach > limit:
+        raise ConfigError(f"reference.frequency: frequency x simulation.t_final + |phase| "
+                          f"reaches {reach:.3g} rad, beyond the loop's sine ({limit:g} rad)")
+    force = cfg["disturbance"]
+    reach = 2 * math.pi * (force["frequency_band"][1] * t + 1)
+    if force["kind"] in ("multisine", "noise") and reach > limit:
+        raise ConfigError(f"disturbance.frequency_band: 2 pi x its top x simulation.t_final "
+                          f"reaches {reach:.3g} rad, beyond the loop's sine ({limit:g} rad)")
 
 
 #: signals sampled per joint in a saved trajectory (the fields of ``closed_loop.Outputs``), and
@@ -192,7 +215,8 @@ SIMULATION = Section("simulation", (
     Key("max_steps", 10_000_000, INTEGER, minimum=1,
         help="dopri5, rodas4: step attempts per trajectory (beyond: flagged inaccurate)"),
 ), help="the time grid and the integrator",
-    checks=(_check_steps, _check_grid, _check_sample_size, _check_tolerance))
+    checks=(_check_steps, _check_grid, _check_sample_size, _check_tolerance,
+            _check_sine_range))
 
 INITIAL = Section("initial", (
     Key("q", [0.2, 0.2], PER_JOINT, unit="rad"),

@@ -85,6 +85,11 @@ BAD = [
     (["--set", "simulation.precision=float32", "--set", "simulation.rtol=1e-10"],
      "simulation.rtol"),
     (["--set", "simulation.max_steps=0"], "simulation.max_steps"),
+    # sines of time beyond the vectorised sine's exact range (NaN there): every trajectory
+    # would diverge
+    (["--set", "reference.frequency=[3e7, 0.5]"], "reference.frequency"),
+    (["--set", "disturbance.kind=multisine", "--set", "disturbance.frequency_band=[1, 5e6]"],
+     "disturbance.frequency_band"),
 ]
 
 
