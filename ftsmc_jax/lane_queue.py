@@ -15,11 +15,11 @@ study keeps its queues fixed by the number of scenarios, ``montecarlo``).
 The queue's program is traced with shared values stored once (``_fusion``), as the fixed
 grid's is, and with each lane at its own time: the arm's angles and the reference take the
 vectorised polynomial sincos in float64, where a plain run of a few lanes keeps XLA's sine
-(one attempt's program: 44 sine and 57 cosine calls, none now). So a queued trajectory agrees
-with a plain run of the same scenario to rounding, not bit for bit. Measured (BENCHMARKS.md,
-optimisation log 31 and 33): one attempt of 64 lanes 4.88 -> 4.20 us for the arm's, and
-1.16x faster again for the reference's; ``ftsmc montecarlo --n 2048 --t-final 2``
-simulated 1.10x faster for the reference's.
+(one attempt's program: 44 sine and 57 cosine calls plain, none queued). So a queued
+trajectory agrees with a plain run of the same scenario to rounding, not bit for bit.
+Measured (BENCHMARKS.md, optimisation log 31 and 33): one attempt of 64 lanes 4.88 ->
+4.20 us for the arm's, and 1.16x faster again for the reference's; ``ftsmc montecarlo --n
+2048 --t-final 2`` simulated 1.10x faster for the reference's.
 """
 from __future__ import annotations
 
