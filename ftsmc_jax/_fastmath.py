@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ._fusion import materialize
+from ._fusion import materialize, traced_once
 
 # pi/2 = sum of parts; all but the last have <= 23 (float64) / 8 (float32) significant bits,
 # so k * part is exact for k < 2**30 (2**16): Cody-Waite reduction. 5 (6) parts carry ~150
@@ -113,6 +113,7 @@ def _magic(c):
     return np.asarray(1.5 * 2.0 ** c.mant, np.float64 if c is _F64 else np.float32)
 
 
+@traced_once
 def _sincos(x):
     c = _c(x)
     ax = jnp.abs(x)  # reduce |x| (k >= 0 keeps sin(-0) = -0), restore the sign at the end
@@ -207,6 +208,7 @@ def _mul_dd(a, h, l, c):
     return p, err + a * l
 
 
+@traced_once
 def _powers_impl(x, exps):
     c = _c(x)
     ok = (x > 0) & (x < jnp.inf)

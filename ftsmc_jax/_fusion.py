@@ -24,11 +24,18 @@ With a shared time the reference is one value per step for the whole batch and X
 costs nothing worth saving; per lane it is a scalar libm call per lane and stage, so the
 reference takes the vectorised polynomial there (``reference.reference``). This switch does
 change values, by rounding: the polynomial and libm differ in the last bit.
+
+:func:`traced_once` marks the loop's pieces that one program calls many times (the
+right-hand side in every stage of every step kind, the reference, the polynomials): JAX
+traces each once per program instead of once per call, with the switches above part of the
+cache's key. It changes tracing time only (2-4x less: BENCHMARKS.md, optimisation log 34);
+XLA inlines the calls, and the forward programs compile to the same results bit for bit.
 """
 from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 
 import jax
 
@@ -75,3 +82,27 @@ def _stored_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     # linear in dx (divided by a primal), so that reverse mode can transpose it
     return _stored(x), dx / (1 + 0 * x)
+
+
+def traced_once(fn):
+    """``fn`` traced once per argument shapes and switch state, however many times one
+    program calls it (the loop's right-hand side: once per stage of every step kind).
+
+    A nested ``jax.jit`` whose trace JAX caches; XLA inlines the call. A forward program
+    gives the same bits as with ``fn`` traced at each call; a derivative may differ in the
+    last bits (its transposed calls sum the cotangents in another order). The switches are
+    passed as static arguments because they are read at trace time: without them a trace
+    made under one state would be reused under the other."""
+    def traced(stored, per_lane, *args):
+        with shared_values_stored(stored, time_per_lane=per_lane):
+            return fn(*args)
+
+    # named after fn in jaxprs, HLO and profiles (not functools.wraps: jit would read fn's
+    # signature through __wrapped__ and misplace the static arguments)
+    traced.__name__, traced.__qualname__ = fn.__name__, fn.__qualname__
+    traced = jax.jit(traced, static_argnums=(0, 1))
+
+    @functools.wraps(fn)
+    def call(*args):
+        return traced(_STORED.get(), _TIME_PER_LANE.get(), *args)
+    return call

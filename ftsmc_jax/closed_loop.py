@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._fusion import traced_once
 from ._pytree import pytree_dataclass
 from .arm import Arm, arm_terms
 from .controllers import Controller, Measurement
@@ -106,6 +107,7 @@ class AccelerationParts:
     unclipped: jax.Array
 
 
+@traced_once
 def closed_loop_parts(system: System, scenario: Scenario, t, x: LoopState):
     """:func:`closed_loop_rhs` plus q'' split into the parts the surface chart needs."""
     qd, dqd, ddqd = reference(system.reference, t)

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from ._fastmath import sincos
-from ._fusion import materialize, time_per_lane
+from ._fusion import materialize, time_per_lane, traced_once
 from ._pytree import pytree_dataclass
 
 
@@ -39,6 +39,7 @@ def paper_reference(dtype=jnp.float64) -> Reference:
                      step_size=jnp.zeros(2, dtype))
 
 
+@traced_once
 def reference(ref: Reference, t):
     """(q_d, q_d', q_d'') at time t, each (n,)."""
     arg = ref.frequency * t + ref.phase

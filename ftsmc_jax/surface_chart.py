@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._fusion import traced_once
 from .arm import arm_terms
 from .closed_loop import LoopState, Scenario, System, closed_loop_parts, closed_loop_rhs
 from .plant import solve_small
@@ -62,6 +63,7 @@ def chart_offset(system: System, t, q, chart):
     return chart * _base(system, t, q)
 
 
+@traced_once
 def chart_rhs(system: System, scenario: Scenario, chart, t, y: LoopState):
     """:func:`closed_loop_rhs` in the surface chart (``y.dq`` holds p).
 

@@ -1,12 +1,14 @@
-"""``ftsmc_jax._fusion.materialize``: the value and its derivatives are those of the identity,
+"""``ftsmc_jax._fusion``: ``materialize``'s value and derivatives are those of the identity,
 and in the compiled program a materialized value is computed once for all its consumers
-while values are being stored (and left alone otherwise)."""
+while values are being stored (and left alone otherwise); ``traced_once`` traces a piece of
+the loop once per program, under the switches in force."""
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ftsmc_jax import _fastmath as fm
-from ftsmc_jax._fusion import materialize, shared_values_stored
+from ftsmc_jax._fusion import materialize, shared_values_stored, traced_once
+from jax.extend import core as jcore
 
 TWO_OVER_PI = "constant(0.63661977236758138)"    # the polynomial sincos's range reduction
 
@@ -92,3 +94,55 @@ def test_the_reference_takes_the_polynomial_only_where_each_lane_has_its_own_tim
     assert libm_calls(plain, t)[0] > 0
     t32 = t.astype(jnp.float32)
     assert libm_calls(per_lane(jnp.float32, time_per_lane=True), t32)[0] > 0
+
+
+def _nested_calls(jaxpr, found=None):
+    """``{name: [inner jaxpr of each call]}`` of the nested jit calls in ``jaxpr``, at any
+    depth (loop bodies, derivative rules)."""
+    found = {} if found is None else found
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "jit":
+            found.setdefault(eqn.params["name"], []).append(eqn.params["jaxpr"])
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                if isinstance(sub, (jcore.ClosedJaxpr, jcore.Jaxpr)):
+                    _nested_calls(getattr(sub, "jaxpr", sub), found)
+    return found
+
+
+def test_the_loop_is_traced_once_per_piece():
+    # an error-controlled run calls the right-hand side in each of its six stages, at the
+    # start and in the chart's entry: one trace serves them all (it was one per call)
+    from ftsmc_jax import build_setup, resolve_config
+    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+    from ftsmc_jax.simulator import simulator
+
+    cfg = resolve_config(values={"simulation.t_final": 0.02})
+    setup = build_setup(cfg)
+    scenario, _ = draw_scenario(ScenarioDistribution.from_config(cfg), setup.system, 5, 0)
+    calls = _nested_calls(jax.make_jaxpr(simulator(setup))(setup.system, scenario).jaxpr)
+    for name in ("closed_loop_parts", "chart_rhs", "reference", "_sincos"):
+        assert len(calls[name]) >= 6, (name, len(calls[name]))
+        assert len({id(j) for j in calls[name]}) == 1, name
+
+
+def test_a_trace_is_reused_only_under_the_same_switches():
+    # the switches are read at trace time, so a cached trace must not cross them
+    traced = []
+
+    @traced_once
+    def piece(x):
+        traced.append(1)
+        return materialize(jnp.sin(x)) * 2
+
+    def divisions(fn, x):
+        return str(jax.make_jaxpr(fn)(x)).count(" div ")
+
+    x = jnp.linspace(0.0, 1.0, 8)
+    plain, kept = divisions(piece, x), divisions(stored(piece), x)
+    assert (plain, kept) == (0, 1) and len(traced) == 2
+    assert (divisions(piece, x), divisions(stored(piece), x)) == (0, 1) and len(traced) == 2
+    divisions(piece, x[:4])                 # another shape: traced again
+    assert len(traced) == 3
+    np.testing.assert_array_equal(np.asarray(jax.jit(stored(piece))(x)),
+                                  np.asarray(jnp.sin(x) * 2))
