@@ -5,10 +5,10 @@ the loop once per program, under the switches in force."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend import core as jcore
 
 from ftsmc_jax import _fastmath as fm
 from ftsmc_jax._fusion import materialize, shared_values_stored, traced_once
-from jax.extend import core as jcore
 
 TWO_OVER_PI = "constant(0.63661977236758138)"    # the polynomial sincos's range reduction
 
