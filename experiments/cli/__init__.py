@@ -19,6 +19,11 @@ import time
 
 EXIT_BAD_INPUT = 2
 
+#: Commands that run without the kept compiled programs (compile_cache.py): ``config``
+#: compiles nothing; ``bench`` and ``throughput`` report compile times, which a program loaded
+#: from the cache would not measure.
+UNCACHED = ("config", "bench", "throughput")
+
 
 class UsageError(Exception):
     """Bad command-line usage (one line)."""
@@ -244,7 +249,15 @@ def main(argv=None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
-        return args.func(args)
+        if args.command in UNCACHED:
+            return args.func(args)
+        from . import compile_cache
+
+        folder = compile_cache.enable()
+        status = args.func(args)
+        if status == 0 and (line := compile_cache.summary(folder)):
+            print(line, file=sys.stderr)
+        return status
     except (UsageError, ConfigError, NotADirectoryError, TimeoutError) as exc:
         print(f"ftsmc: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
