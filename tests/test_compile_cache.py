@@ -65,6 +65,14 @@ def test_a_second_run_loads_its_program_and_writes_the_same_bytes(tmp_path):
     a, b = (json.loads((d / "metrics.json").read_text()) for d in (first, second))
     a.pop("wall_time_s"), b.pop("wall_time_s")
     assert a == b
+    # an entry cut short (a process stopped while writing it) is dropped and written again,
+    # not read and warned about on every run
+    whole = kept[0].read_bytes()
+    kept[0].write_bytes(whole[:1000])
+    proc = _ftsmc([*SIMULATE, "--out", str(tmp_path / "third")], env)
+    assert proc.returncode == 0 and "Error reading" not in proc.stderr
+    assert "CACHE MISS for 'jit_run'" in proc.stderr
+    assert len(kept[0].read_bytes()) > 1000      # written again, whole (its size varies)
 
 
 def test_a_folder_that_cannot_be_made_is_reported_and_the_run_goes_on(tmp_path):

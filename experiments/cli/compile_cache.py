@@ -83,6 +83,36 @@ def cache_dir(environ) -> Path | None:
     return base / "xla" / host_kind(_cpu_description(), platform.machine(), versions)
 
 
+def drop_unreadable(folder: Path) -> list[str]:
+    """Remove the entries written since the last call that do not decompress (a process
+    stopped while writing one, a full disk); returns their names.
+
+    JAX writes an entry in place and never replaces one that exists, so a truncated entry
+    would stay for good, with a warning and a fresh compilation on every later run. Only the
+    entries newer than the folder's ``.checked`` stamp are read, so the check costs the size
+    of what the last runs wrote, not of the whole folder."""
+    try:
+        from jax._src.compilation_cache import decompress_executable
+    except ImportError:         # another JAX layout: leave the entries to JAX
+        return []
+    stamp = folder / ".checked"
+    since = stamp.stat().st_mtime_ns if stamp.exists() else 0
+    stamp.touch()
+    dropped = []
+    for entry in folder.glob("*-cache"):
+        try:
+            if entry.stat().st_mtime_ns < since:
+                continue
+            decompress_executable(entry.read_bytes())
+        except FileNotFoundError:
+            continue            # evicted meanwhile by another process
+        except Exception:       # any decompression error: the entry is unusable
+            entry.unlink(missing_ok=True)
+            (folder / (entry.name[:-len("-cache")] + "-atime")).unlink(missing_ok=True)
+            dropped.append(entry.name)
+    return dropped
+
+
 class _Tally:
     """Programs loaded from the cache (with the compile time they saved) and programs
     compiled and written to it, counted from JAX's monitoring events since :func:`enable`."""
@@ -141,6 +171,7 @@ def enable(environ=os.environ) -> Path | None:
         print(f"ftsmc: note: compiled programs are not kept between runs ({exc.strerror}: "
               f"{folder}); set {ENV} to a writable folder, or to 'off'", file=sys.stderr)
         return None
+    drop_unreadable(folder)
     jax.config.update("jax_compilation_cache_dir", str(folder))
     if importlib.util.find_spec("filelock") is not None:
         jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
