@@ -7,7 +7,8 @@ study run again with another seed, ``make demo`` again) can load them instead. A
 executable is the program compiled before, so results are byte-identical with or without it.
 Every command but those of the command line's ``UNCACHED`` (``bench`` and ``throughput`` time
 compilation) turns it on before its first compilation, and ends with one line on what it
-loaded and kept.
+loaded and kept. JAX keeps no program with a host callback: the fixed grid's progress
+reports (``simulate`` and ``reproduce`` with ``method = "rk4"``) are compiled every time.
 
 Where they are kept, in this order:
 
@@ -119,6 +120,7 @@ class _Tally:
     loaded = 0
     saved_s = 0.0
     kept = 0
+    listening = False           # the listeners are registered once per process
 
 
 def _count(event, **_):
@@ -134,7 +136,7 @@ def _count_saved(event, seconds, **_):
 
 
 def _listen_once():
-    if not getattr(_Tally, "listening", False):
+    if not _Tally.listening:
         import jax.monitoring
 
         jax.monitoring.register_event_listener(_count)
