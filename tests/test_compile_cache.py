@@ -11,8 +11,10 @@ import numpy as np
 
 from ftsmc_experiments.cli.compile_cache import ENV, cache_dir, host_kind
 
-SIMULATE = ["simulate", "--set", "simulation.t_final=0.05", "--set",
-            "simulation.save_every=0.005", "--no-plots"]
+# the plainest law (the quickest to compile) on the error-controlled default: the fixed grid
+# reports progress through a host callback, and JAX keeps no program that has one
+SIMULATE = ["simulate", "--set", "controller.kind=smc", "--set", "simulation.t_final=0.05",
+            "--set", "simulation.save_every=0.005", "--no-plots"]
 
 
 def _process_env(**extra):
