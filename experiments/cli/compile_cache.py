@@ -84,9 +84,9 @@ def cache_dir(environ) -> Path | None:
     return base / "xla" / host_kind(_cpu_description(), platform.machine(), versions)
 
 
-def drop_unreadable(folder: Path) -> list[str]:
+def drop_unreadable(folder: Path) -> None:
     """Remove the entries written since the last call that do not decompress (a process
-    stopped while writing one, a full disk); returns their names.
+    stopped while writing one, a full disk).
 
     JAX writes an entry in place and never replaces one that exists, so a truncated entry
     would stay for good, with a warning and a fresh compilation on every later run. Only the
@@ -95,11 +95,10 @@ def drop_unreadable(folder: Path) -> list[str]:
     try:
         from jax._src.compilation_cache import decompress_executable
     except ImportError:         # another JAX layout: leave the entries to JAX
-        return []
+        return
     stamp = folder / ".checked"
     since = stamp.stat().st_mtime_ns if stamp.exists() else 0
     stamp.touch()
-    dropped = []
     for entry in folder.glob("*-cache"):
         try:
             if entry.stat().st_mtime_ns < since:
@@ -110,8 +109,6 @@ def drop_unreadable(folder: Path) -> list[str]:
         except Exception:       # any decompression error: the entry is unusable
             entry.unlink(missing_ok=True)
             (folder / (entry.name[:-len("-cache")] + "-atime")).unlink(missing_ok=True)
-            dropped.append(entry.name)
-    return dropped
 
 
 class _Tally:
