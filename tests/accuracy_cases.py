@@ -33,6 +33,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import multiprocessing
 import os
 import pathlib
 import tempfile
@@ -455,7 +456,10 @@ def reference_solutions(cases, methods=(PRIMARY, SECONDARY), processes: int = 2)
             for c, m in todo:
                 out[(c.name, m)] = solve_and_store(c, m)
         else:
-            with cf.ProcessPoolExecutor(max_workers=processes, initializer=_nice_worker) as pool:
+            # spawned, not forked: the caller may be running JAX's threads (a fork copies
+            # whatever lock one of them holds)
+            with cf.ProcessPoolExecutor(max_workers=processes, initializer=_nice_worker,
+                                        mp_context=multiprocessing.get_context("spawn")) as pool:
                 futures = {pool.submit(solve_and_store, c, m): (c, m) for c, m in todo}
                 for f in cf.as_completed(futures):
                     c, m = futures[f]

@@ -1,6 +1,7 @@
 """The simulator against an independent integration of the same ODE, and the integrator's
 measured order of convergence."""
 import concurrent.futures as cf
+import multiprocessing
 
 import jax
 import jax.numpy as jnp
@@ -36,9 +37,12 @@ def scipy_reference(controller, q0, dq0):
 
 @pytest.fixture(scope="module")
 def references():
-    """All scipy solves at once, on both cores (they take ~10-30 s each)."""
+    """All scipy solves at once, on both cores (they take ~10-30 s each). The workers are
+    spawned, not forked: this process runs JAX's threads, and a fork copies whatever lock one
+    of them holds (Python warns that it may deadlock)."""
     jobs = [(c, q0, dq0) for c in ("ftsmc-rbf", "ntsmc") for q0, dq0 in starts()]
-    with cf.ProcessPoolExecutor(max_workers=2) as pool:
+    with cf.ProcessPoolExecutor(max_workers=2,
+                                mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(scipy_reference, *zip(*jobs)))
     return {(c, i): r for (c, *_), i, r in zip(jobs, [0, 1, 2, 3] * 2, results)}
 
