@@ -15,7 +15,11 @@ fixed grid steps its graded start and its uniform phase in one loop), for a batc
   the batch's shared time: once per step, whatever the batch);
 * ``sincos_passes``: batched fusions that run the polynomial sincos (they hold its range
   reduction constant 2/pi): one per distinct angle argument and stage;
-* ``exp``, ``log``: instructions in batched fusions.
+* ``exp``, ``log``: instructions in batched fusions;
+* ``fused_ops``: the operations inside all the step's fusions (parameters, constants and
+  bitcasts aside): what its kernels compute per element. A value that XLA copies into
+  several consumer fusions is counted once in each, so this is what grows when a chain of
+  producers is recomputed inside many kernels.
 """
 from __future__ import annotations
 
@@ -23,6 +27,11 @@ import re
 
 # the polynomial's range reduction constant, as float64 or float32 prints it
 _TWO_OVER_PI = re.compile(r"constant\(0\.636619[78]\d*\)")
+
+
+# an instruction that computes something (not a parameter, constant, bitcast or tuple access)
+_OPERATION = re.compile(
+    r"= \S+ (?!parameter\(|constant\(|bitcast\(|get-tuple-element\(|tuple\()[\w\-]+\(")
 
 
 def _computations(hlo: str) -> dict[str, list[str]]:
@@ -78,7 +87,7 @@ def step_counts(hlo: str, batch: int, body: str | None = None) -> dict[str, int]
         return lines
 
     counts = dict(fusions=0, dots=0, lane_trig=0, shared_trig=0, sincos_passes=0, exp=0,
-                  log=0)
+                  log=0, fused_ops=0)
     for line in body:
         m = re.search(r"= (\S+) (fusion|dot)\(", line)
         if not m:
@@ -89,6 +98,7 @@ def step_counts(hlo: str, batch: int, body: str | None = None) -> dict[str, int]
         counts["fusions"] += 1
         sub = re.search(r"calls=%([\w.\-]+)", line)
         inner = "\n".join(called(sub.group(1), set())) if sub else ""
+        counts["fused_ops"] += len(_OPERATION.findall(inner))
         trig = len(re.findall(r" (?:sine|cosine)\(", inner))
         batched = _batched(m.group(1).lstrip("("), batch)
         counts["lane_trig" if batched else "shared_trig"] += trig

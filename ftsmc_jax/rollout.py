@@ -69,6 +69,9 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
         with shared_values_stored():
             return _run(system, scenario)
 
+    # reverse mode: each stage's state stored once (``_stage_inputs_stored``)
+    stage = _stage_inputs_stored(stepper) if checkpoint else stepper
+
     def _run(system: System, scenario: Scenario) -> Rollout:
         dtype = scenario.q0.dtype
 
@@ -77,9 +80,9 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
 
         def step(x, acc, t, h):
             if system.controller.uses_surface_chart:
-                x1, out = chart_step(stepper, system, scenario, t, x, h)
+                x1, out = chart_step(stage, system, scenario, t, x, h)
             else:
-                x1, out = stepper(fun, t, x, h)
+                x1, out = stage(fun, t, x, h)
             # out is the signals at (t, x): the metrics' left-point rule over [t, t + h]
             return x1, metrics_update(metric_config, steady_start, acc, t, h, out, x), out
 
@@ -135,6 +138,21 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
         return Rollout(metrics=metrics, final_state=x, trajectory=trajectory)
 
     return run
+
+
+def _stage_inputs_stored(stepper):
+    """``stepper`` with the state of each of its stages stored once (``_fusion.materialize``)
+    before the right-hand side reads it; the values are the same.
+
+    Why, in reverse mode only: the backward loop recomputes the step and then runs its
+    cotangents back through the stages, and XLA's fusion copies each stage's state (the
+    previous stage's sums) into the many kernels that read it, so the chains of all earlier
+    stages are recomputed inside the later ones. Stored, the value and gradient take 0.68x
+    the time (BENCHMARKS.md, optimisation log 37); the forward pass is 1.14x slower with it,
+    so the forward programs do not use it."""
+    def stepped(rhs, t, y, h):
+        return stepper(lambda s, v: rhs(s, jax.tree_util.tree_map(materialize, v)), t, y, h)
+    return stepped
 
 
 def _samples_before_the_end(grid: TimeGrid) -> int:

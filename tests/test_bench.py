@@ -183,3 +183,17 @@ def test_the_gradient_stores_its_sines_too(bench_report):
     counts = reverse["per_step_of_loops"]
     assert all(c["lane_trig"] == 0 for c in counts)
     assert max(c["sincos_passes"] for c in counts) <= 12
+
+
+@pytest.mark.slow
+def test_the_gradient_recomputes_no_stage_inside_the_next(bench_report):
+    # The backward loop recomputes the step and runs the cotangents back through its four
+    # stages. With each stage's state stored once (rollout._stage_inputs_stored) its kernels
+    # compute 2.6x the operations of the forward program's step (9,030 against 3,436 when
+    # this was written); without, XLA copied each stage's state, with the chains of the
+    # stages before it, into the kernels that read it: 4.1x (14,112), and the value and
+    # gradient took 1.5x the time.
+    forward = next(r for r in bench_report["results"] if r["name"] == "forward")
+    reverse = next(r for r in bench_report["results"] if r.get("strategy") == "reverse")
+    _, backward = reverse["per_step_of_loops"]
+    assert backward["fused_ops"] <= 3 * forward["per_step"]["fused_ops"]
