@@ -189,9 +189,9 @@ def test_the_gradient_stores_its_sines_too(bench_report):
 def test_the_gradient_recomputes_no_stage_inside_the_next(bench_report):
     # The backward loop recomputes the step and runs the cotangents back through its four
     # stages. With each stage's state stored once (rollout._stage_inputs_stored) its kernels
-    # compute 2.6x the operations of the forward program's step (9,030 against 3,436 when
+    # compute 2.6x the operations of the forward program's step (9,030 against 3,450 when
     # this was written); without, XLA copied each stage's state, with the chains of the
-    # stages before it, into the kernels that read it: 4.1x (14,112), and the value and
+    # stages before it, into the kernels that read it: 4.1x (14,134), and the value and
     # gradient took 1.5x the time.
     forward = next(r for r in bench_report["results"] if r["name"] == "forward")
     reverse = next(r for r in bench_report["results"] if r.get("strategy") == "reverse")
