@@ -53,7 +53,8 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
     default). Controllers that ``use_surface_chart`` are stepped in the chart.
 
     ``checkpoint=True`` rematerialises each step in reverse mode (memory ~ state per step
-    instead of every RK4 stage). ``progress``: optional host callable ``progress(cell)``
+    instead of every RK4 stage) and stores each stage's state once
+    (:func:`_stage_inputs_stored`). ``progress``: optional host callable ``progress(cell)``
     called about ``progress_updates`` times with the grid cell reached (for long runs).
     """
     steady_start = metric_config.steady_start(grid.t_final)
@@ -69,7 +70,6 @@ def make_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(),
         with shared_values_stored():
             return _run(system, scenario)
 
-    # reverse mode: each stage's state stored once (``_stage_inputs_stored``)
     stage = _stage_inputs_stored(stepper) if checkpoint else stepper
 
     def _run(system: System, scenario: Scenario) -> Rollout:
