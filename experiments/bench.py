@@ -17,6 +17,7 @@ import sys
 import time
 
 from ftsmc_jax import study
+from ftsmc_jax.xla_options import compiler_options, jit
 
 from .loop_hlo import loops, step_counts
 
@@ -85,7 +86,7 @@ def _timed(fn, args, repeats):
     import jax
 
     start = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
+    compiled = jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
     wall, out = _median_time(compiled, args, repeats)
     return wall, compile_s, (out, compiled)
@@ -121,7 +122,7 @@ def forward_program(precision, batch, steps):
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
     args = (setup.system, scenarios)
     start = time.perf_counter()
-    program = jax.jit(_forward_run(setup)).lower(*args).compile()
+    program = jit(_forward_run(setup)).lower(*args).compile()
     return program, args, setup.grid.n_steps, time.perf_counter() - start
 
 
@@ -148,7 +149,7 @@ def forward_on_cores(precision, batch, steps, repeats, workers):
     import numpy as np
 
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
-    run = jax.jit(_forward_run(setup))
+    run = jit(_forward_run(setup))
     edges = np.linspace(0, batch, min(workers, batch) + 1).astype(int)
     shares = [jax.tree_util.tree_map(lambda a, lo=lo, hi=hi: a[lo:hi], scenarios)
               for lo, hi in zip(edges[:-1], edges[1:])]
@@ -241,7 +242,7 @@ def baselines(batch, steps, repeats, one_at_a_time=4):
     from .numpy_loop import NumpyLoop
 
     cfg, setup, scenarios, q0, dq0 = _setup("float64", steps, batch)
-    ours = jax.jit(_forward_run(setup))
+    ours = jit(_forward_run(setup))
     q_ours = np.asarray(ours(setup.system, scenarios).final_state.q)
     loop = NumpyLoop(cfg)
     one_at_a_time = min(one_at_a_time, batch)
@@ -280,7 +281,7 @@ def memory_probe(steps, batch):
 
     study.enable_precision()
     _, setup, scenarios, _, _ = _setup("float64", steps, batch)
-    run = jax.jit(_forward_run(setup))
+    run = jit(_forward_run(setup))
     jax.block_until_ready(run(setup.system, scenarios))
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
@@ -408,4 +409,5 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
         ratios["forward_on_cores_vs_vectorised_ceiling"] = (
             on_cores / ceilings["vectorised"]["traj_steps_per_s"])
     return {"device": jax.devices()[0].device_kind, "jax_version": jax.__version__,
-            "results": results, "ratios": ratios, "memory": mem}
+            "compiler_options": compiler_options(), "results": results, "ratios": ratios,
+            "memory": mem}

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 from ftsmc_jax import controllers, study
+from ftsmc_jax.xla_options import jit
 
 PLANTS = ("uncertain", "ideal")
 
@@ -167,7 +168,7 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
                     s = s.replace(errors=jax.tree_util.tree_map(jnp.zeros_like, s.errors),
                                   force=jax.tree_util.tree_map(jnp.zeros_like, s.force))
                 scenarios.append(s)
-        metrics = jax.jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(
+        metrics = jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(
             setup.system, stack_scenarios(scenarios)).metrics
         reach = np.asarray(metrics.reaching_time).reshape(2, spec.n, n_j)
         settle = np.asarray(metrics.convergence_time).reshape(2, spec.n, n_j)

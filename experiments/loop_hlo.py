@@ -19,7 +19,10 @@ fixed grid steps its graded start and its uniform phase in one loop), for a batc
 * ``fused_ops``: the operations inside all the step's fusions (parameters, constants and
   bitcasts aside): what its kernels compute per element. A value that XLA copies into
   several consumer fusions is counted once in each, so this is what grows when a chain of
-  producers is recomputed inside many kernels.
+  producers is recomputed inside many kernels;
+* ``library_fusions``: fusions handed to a kernel library (YNNPACK, XNNPACK, oneDNN:
+  ``"kind":"__ynn_fusion"`` and the like) instead of XLA's own code; the project's programs
+  turn them off (``ftsmc_jax.xla_options``), so this should be 0.
 """
 from __future__ import annotations
 
@@ -32,6 +35,10 @@ _TWO_OVER_PI = re.compile(r"constant\(0\.636619[78]\d*\)")
 # an instruction that computes something (not a parameter, constant, bitcast or tuple access)
 _OPERATION = re.compile(
     r"= \S+ (?!parameter\(|constant\(|bitcast\(|get-tuple-element\(|tuple\()[\w\-]+\(")
+
+
+# a fusion that XLA:CPU hands to a kernel library (its backend config names the library)
+_LIBRARY_FUSION = re.compile(r'"kind":"__(?:ynn|xnn|onednn)_fusion"')
 
 
 def _computations(hlo: str) -> dict[str, list[str]]:
@@ -87,7 +94,7 @@ def step_counts(hlo: str, batch: int, body: str | None = None) -> dict[str, int]
         return lines
 
     counts = dict(fusions=0, dots=0, lane_trig=0, shared_trig=0, sincos_passes=0, exp=0,
-                  log=0, fused_ops=0)
+                  log=0, fused_ops=0, library_fusions=0)
     for line in body:
         m = re.search(r"= (\S+) (fusion|dot)\(", line)
         if not m:
@@ -96,6 +103,7 @@ def step_counts(hlo: str, batch: int, body: str | None = None) -> dict[str, int]
             counts["dots"] += 1
             continue
         counts["fusions"] += 1
+        counts["library_fusions"] += bool(_LIBRARY_FUSION.search(line))
         sub = re.search(r"calls=%([\w.\-]+)", line)
         inner = "\n".join(called(sub.group(1), set())) if sub else ""
         counts["fused_ops"] += len(_OPERATION.findall(inner))

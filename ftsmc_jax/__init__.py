@@ -21,6 +21,7 @@ from .rollout import (Rollout, Trajectory, batch_simulator, make_simulator, stac
                       tracking_cost)
 from .steppers import rk4_step
 from .surface import Gains, reaching_law, sliding_surface
+from .xla_options import compiler_options, jit
 
 __version__ = "0.1.0"
 
@@ -80,4 +81,6 @@ __all__ = [
     "Gains",
     "reaching_law",
     "sliding_surface",
+    "compiler_options",
+    "jit",
 ]

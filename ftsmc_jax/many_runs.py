@@ -19,6 +19,7 @@ from ._pytree import tree_stack
 from .builders import Setup, build_setup, compiled_structure
 from .closed_loop import Outputs
 from .simulator import simulator
+from .xla_options import jit
 
 #: the signals of a saved trajectory: every field of ``Outputs``
 SIGNALS = tuple(f.name for f in dataclasses.fields(Outputs))
@@ -54,7 +55,7 @@ def _run_group(members, save, on_progress):
     scenario = tree_stack([s.scenario for s in setups])
     first = setups[0]
     sim = simulator(first, save=save, progress=on_progress, progress_updates=20)
-    result = jax.block_until_ready(jax.jit(jax.vmap(sim))(system, scenario))
+    result = jax.block_until_ready(jit(jax.vmap(sim))(system, scenario))
     out = []
     for b, (name, setup) in enumerate(members):
         metrics = {f.name: np.asarray(getattr(result.metrics, f.name)[b])

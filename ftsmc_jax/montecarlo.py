@@ -54,6 +54,7 @@ from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, 
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .schema import montecarlo_rtol
 from .stats import describe, wilson_interval
+from .xla_options import jit
 
 DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
                "gravity_error")
@@ -309,12 +310,12 @@ class StudyRunner:
             def draw(system, indices):
                 return jax.vmap(lambda i: draw_scenario(dist, system, seed, i))(indices)
 
-            @jax.jit
+            @jit
             def streamed(system, indices):
                 scenarios, draws = draw(system, indices)
                 return scenarios, draws, run(system, scenarios)
 
-            @jax.jit
+            @jit
             def recomputed(system, scenarios, metrics, steps):
                 # the ones the explicit pair stalled on, again with the stiff pair, from the
                 # very scenarios the first program drew (not drawn again in another program,
@@ -343,7 +344,7 @@ class StudyRunner:
                 return draw, rollout.trajectory
             return draw, (rollout.metrics, rollout.steps)
 
-        return jax.jit(jax.vmap(one, in_axes=(None, 0)))
+        return jit(jax.vmap(one, in_axes=(None, 0)))
 
     def evaluate(self, start: int, stop: int) -> dict:
         """Draws and metrics (dicts of numpy arrays) of the scenarios ``start .. stop - 1``.

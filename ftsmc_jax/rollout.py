@@ -22,6 +22,7 @@ from .grid import TimeGrid
 from .metrics import MetricConfig, Metrics, metrics_finalize, metrics_init, metrics_update
 from .steppers import DEFAULT_STEPPER
 from .surface_chart import chart_step
+from .xla_options import jit
 
 
 @pytree_dataclass
@@ -197,7 +198,7 @@ def _step_schedule(grid: TimeGrid):
 
 def batch_simulator(grid: TimeGrid, metric_config: MetricConfig = MetricConfig(), **kw):
     """``jit(vmap(run))`` over a batch of scenarios (leading axis), one shared system."""
-    return jax.jit(jax.vmap(make_simulator(grid, metric_config, **kw), in_axes=(None, 0)))
+    return jit(jax.vmap(make_simulator(grid, metric_config, **kw), in_axes=(None, 0)))
 
 
 def stack_scenarios(scenarios) -> Scenario:

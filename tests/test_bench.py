@@ -11,9 +11,11 @@ import pytest
 from ftsmc_experiments.bench import _setup
 from ftsmc_experiments.loop_hlo import loops
 from ftsmc_experiments.numpy_loop import NumpyLoop
-from ftsmc_jax import build_setup, make_simulator, resolve_config
+from ftsmc_jax import build_setup, compiler_options, make_simulator, resolve_config
+from ftsmc_jax import jit as project_jit
 
 import jax
+import jax.numpy as jnp
 
 
 def test_numpy_baseline_matches_the_simulator():
@@ -197,3 +199,36 @@ def test_the_gradient_recomputes_no_stage_inside_the_next(bench_report):
     reverse = next(r for r in bench_report["results"] if r.get("strategy") == "reverse")
     _, backward = reverse["per_step_of_loops"]
     assert backward["fused_ops"] <= 3 * forward["per_step"]["fused_ops"]
+
+
+def _network_activations(Z, centers):
+    # the shape of the network's activations (network.rbf_basis), a batch of lanes
+    dist2 = (jnp.sum(Z * Z, axis=1)[:, None] - 2 * centers * jnp.sum(Z, axis=1)[:, None]
+             + Z.shape[1] * centers**2)
+    return jnp.exp(-jnp.maximum(dist2, 0.0) / 0.5)
+
+
+def test_the_project_compiles_without_library_fusions():
+    # XLA:CPU hands the activations' reduction and exponential to YNNPACK by default; the
+    # project turns that off (ftsmc_jax.xla_options: its fusion ran the wide fixed grid 1.3x
+    # slower). Plain jax.jit shows that this jaxlib makes such a fusion, ftsmc_jax.jit that
+    # the project's option removes it.
+    args = (jnp.linspace(-1.0, 1.0, 4096 * 8).reshape(4096, 8), jnp.linspace(-2.0, 2.0, 16))
+    plain = jax.jit(_network_activations).lower(*args).compile().as_text()
+    if '"kind":"__ynn_fusion"' not in plain:
+        pytest.skip("this jaxlib makes no YNNPACK fusion of the activations")
+    assert compiler_options(), "the option is known to this jaxlib but not applied"
+    ours = project_jit(_network_activations).lower(*args).compile().as_text()
+    assert '"kind":"__ynn_fusion"' not in ours
+    # the same values but for the squared norm's summation order, whose rounding the
+    # exponent (up to ~150 here) scales: 2.9e-14 relative when this was written
+    np.testing.assert_allclose(project_jit(_network_activations)(*args),
+                               jax.jit(_network_activations)(*args), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_the_bench_programs_use_no_library_fusion(bench_report):
+    assert bench_report["compiler_options"] == compiler_options()
+    for r in bench_report["results"]:
+        if r["name"] == "forward":
+            assert r["per_step"]["library_fusions"] == 0

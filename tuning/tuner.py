@@ -26,6 +26,7 @@ import optax
 
 from ftsmc_jax._output import write_npz_atomic
 from ftsmc_jax.simulator import simulator
+from ftsmc_jax.xla_options import jit
 
 from .objective import (CostWeights, balanced_limit_weight, make_cost, make_scenario_costs,
                         scenario_batch, surrogate_setup)
@@ -73,14 +74,14 @@ class Tuner:
         self.screen = opts.risk.screen_size(opts.batch) if opts.tail_screen else opts.batch
         # reported costs: the plant as configured (clipped torque if limited)
         cost = make_cost(setup, opts.weights, checkpoint=False, risk=opts.risk)
-        self.cost_of_gains = jax.jit(cost)
-        self.scenario_costs = jax.jit(make_scenario_costs(setup, opts.weights,
+        self.cost_of_gains = jit(cost)
+        self.scenario_costs = jit(make_scenario_costs(setup, opts.weights,
                                                           checkpoint=False))
         # a group of candidates, each on its own batch (random search) or on one (CMA-ES)
-        self.cost_of_gain_group = jax.jit(jax.vmap(cost))
-        self.cost_of_candidates = jax.jit(jax.vmap(cost, in_axes=(0, None)))
+        self.cost_of_gain_group = jit(jax.vmap(cost))
+        self.cost_of_candidates = jit(jax.vmap(cost, in_axes=(0, None)))
         # one scenario's saved trajectory (the report's figures and peak torques)
-        self.trajectory = jax.jit(simulator(setup, save=True))
+        self.trajectory = jit(simulator(setup, save=True))
         # the gradient: through the unclipped loop with the limit as a penalty (objective.py)
         self.limit_weight = 0.0
         if setup.system.torque_limited:
@@ -102,7 +103,7 @@ class Tuner:
             surrogate = lambda g, tail: jnp.sum(weights * per(g, tail))  # noqa: E731
             ranking = make_scenario_costs(sur, opts.weights, checkpoint=False,
                                           limit_weight=self.limit_weight)
-            self.screen_costs = jax.jit(lambda u, s: ranking(self.gains(u), s))
+            self.screen_costs = jit(lambda u, s: ranking(self.gains(u), s))
         else:
             surrogate = make_cost(sur, opts.weights, limit_weight=self.limit_weight,
                                   risk=opts.risk)
@@ -111,7 +112,7 @@ class Tuner:
             g = feasible_gains(self.param, u, opts.budget, opts.bound_kind)
             return surrogate(g, scenarios)
 
-        self.value_and_grad = jax.jit(jax.value_and_grad(objective))
+        self.value_and_grad = jit(jax.value_and_grad(objective))
         self.optimizer = make_optimizer(opts)
 
     # ------------------------------------------------------------------ pieces

@@ -166,6 +166,7 @@ def cmd_simulate(args) -> int:
     from ftsmc_jax.config import to_toml
     from ftsmc_jax.metrics import METRIC_NAMES
     from ftsmc_jax.simulator import describe_integration, simulator, stiff_fallback, stiff_remedy
+    from ftsmc_jax.xla_options import jit
 
     setup = build_setup(cfg)
     grid = setup.grid
@@ -180,7 +181,7 @@ def cmd_simulate(args) -> int:
             print(f"\r  simulating: {100 * int(cell) / grid.n_cells:5.1f} % "
                   f"(t = {int(cell) * grid.dt:.2f} s)", end="", file=sys.stderr, flush=True)
 
-    run = jax.jit(simulator(setup, save=True, progress=progress))
+    run = jit(simulator(setup, save=True, progress=progress))
     start = time.perf_counter()
     result = jax.block_until_ready(run(setup.system, setup.scenario))
     fallback = stiff_fallback(setup)
@@ -191,7 +192,7 @@ def cmd_simulate(args) -> int:
               f"{int(explicit.accepted + explicit.rejected):,} attempts: recomputing with "
               f"{method}", file=sys.stderr)
         result = jax.block_until_ready(
-            jax.jit(simulator(fallback, save=True))(setup.system, setup.scenario))
+            jit(simulator(fallback, save=True))(setup.system, setup.scenario))
         result = result.replace(steps=result.steps.replace(stiff_rerun=True))
     wall = time.perf_counter() - start
     if sys.stderr.isatty():
