@@ -83,8 +83,6 @@ def _setup(precision, uniform_steps, batch, seed=0):
 
 
 def _timed(fn, args, repeats):
-    import jax
-
     start = time.perf_counter()
     compiled = jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - start
@@ -117,8 +115,6 @@ def forward_program(precision, batch, steps):
     """The forward pass's compiled program, its arguments, its step count and its compile
     time, ``(program, args, n_steps, compile_s)``, compiled once per bench (``forward``
     times it; ``interleaved_ratios`` times it in turn with another program)."""
-    import jax
-
     _, setup, scenarios, _, _ = _setup(precision, steps, batch)
     args = (setup.system, scenarios)
     start = time.perf_counter()
@@ -236,7 +232,6 @@ def interleaved_ratios(calls, repeats) -> dict:
 
 def baselines(batch, steps, repeats, one_at_a_time=4):
     """The NumPy loop, vectorised and one at a time, checked against ours (float64)."""
-    import jax
     import numpy as np
 
     from .numpy_loop import NumpyLoop
