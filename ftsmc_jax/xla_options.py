@@ -2,11 +2,12 @@
 applies them.
 
 XLA:CPU (jaxlib 0.10) hands some fusions of a reduction and elementwise work to YNNPACK
-(``kind: "__ynn_fusion"`` in the optimised HLO). In the loop that is the network's activations
-``psi_j(Z) = exp(-||Z - c_j||^2 / (2 b^2))`` (paper Section 4, ``network.rbf_basis``), 16
-nodes per lane and stage: a batch's squared norms and an exponential, one kernel per stage. At 4096 lanes on the fixed grid those four kernels
-were a third of a step's time, and XLA's own loop fusion of the same work runs the whole
-step 1.3x faster (1.29x at 4096 lanes, 1.38x at 1024, 1.33x in float32; no change at 64
+(``kind: "__ynn_fusion"`` in the optimised HLO). In the loop that is the network's
+activations ``psi_j(Z) = exp(-||Z - c_j||^2 / (2 b^2))`` (paper Section 4,
+``network.rbf_basis``), 16 nodes per lane and stage: a batch's squared norms and an
+exponential, one kernel per stage. At 4096 lanes on the fixed grid those four kernels were a
+third of a step's time, and XLA's own loop fusion of the same work runs the whole step 1.3x
+faster (1.29x at 4096 lanes, 1.38x at 1024, 1.33x in float32; no change at 64
 lanes nor in a study's 64-lane queue, where the kernels are small: BENCHMARKS.md,
 optimisation log 38). So the option list is empty, which turns YNNPACK's fusions off.
 

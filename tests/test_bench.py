@@ -11,8 +11,10 @@ import pytest
 from ftsmc_experiments.bench import _setup
 from ftsmc_experiments.loop_hlo import loops
 from ftsmc_experiments.numpy_loop import NumpyLoop
-from ftsmc_jax import build_setup, compiler_options, make_simulator, resolve_config
+from ftsmc_jax import (RBFNetwork, build_setup, compiler_options, make_simulator,
+                       resolve_config)
 from ftsmc_jax import jit as project_jit
+from ftsmc_jax.network import rbf_basis
 
 import jax
 import jax.numpy as jnp
@@ -201,29 +203,25 @@ def test_the_gradient_recomputes_no_stage_inside_the_next(bench_report):
     assert backward["fused_ops"] <= 3 * forward["per_step"]["fused_ops"]
 
 
-def _network_activations(Z, centers):
-    # the shape of the network's activations (network.rbf_basis), a batch of lanes
-    dist2 = (jnp.sum(Z * Z, axis=1)[:, None] - 2 * centers * jnp.sum(Z, axis=1)[:, None]
-             + Z.shape[1] * centers**2)
-    return jnp.exp(-jnp.maximum(dist2, 0.0) / 0.5)
-
-
 def test_the_project_compiles_without_library_fusions():
     # XLA:CPU hands the activations' reduction and exponential to YNNPACK by default; the
     # project turns that off (ftsmc_jax.xla_options: its fusion ran the wide fixed grid 1.3x
-    # slower). Plain jax.jit shows that this jaxlib makes such a fusion, ftsmc_jax.jit that
-    # the project's option removes it.
-    args = (jnp.linspace(-1.0, 1.0, 4096 * 8).reshape(4096, 8), jnp.linspace(-2.0, 2.0, 16))
-    plain = jax.jit(_network_activations).lower(*args).compile().as_text()
+    # slower). Plain jax.jit shows that this jaxlib makes such a fusion of the network's
+    # activations over a batch, ftsmc_jax.jit that the project's option removes it.
+    net = RBFNetwork(centers=jnp.linspace(-2.0, 2.0, 16), width=jnp.asarray(0.5),
+                     gamma=jnp.asarray(1.0), sigma=jnp.asarray(0.0))
+    activations = jax.vmap(rbf_basis, in_axes=(None, 0))
+    args = (net, jnp.linspace(-1.0, 1.0, 4096 * 8).reshape(4096, 8))
+    plain = jax.jit(activations).lower(*args).compile().as_text()
     if '"kind":"__ynn_fusion"' not in plain:
         pytest.skip("this jaxlib makes no YNNPACK fusion of the activations")
     assert compiler_options(), "the option is known to this jaxlib but not applied"
-    ours = project_jit(_network_activations).lower(*args).compile().as_text()
+    ours = project_jit(activations).lower(*args).compile().as_text()
     assert '"kind":"__ynn_fusion"' not in ours
     # the same values but for the squared norm's summation order, whose rounding the
     # exponent (up to ~150 here) scales: 2.9e-14 relative when this was written
-    np.testing.assert_allclose(project_jit(_network_activations)(*args),
-                               jax.jit(_network_activations)(*args), rtol=1e-12)
+    np.testing.assert_allclose(project_jit(activations)(*args), jax.jit(activations)(*args),
+                               rtol=1e-12)
 
 
 @pytest.mark.slow

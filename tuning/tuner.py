@@ -76,7 +76,7 @@ class Tuner:
         cost = make_cost(setup, opts.weights, checkpoint=False, risk=opts.risk)
         self.cost_of_gains = jit(cost)
         self.scenario_costs = jit(make_scenario_costs(setup, opts.weights,
-                                                          checkpoint=False))
+                                                      checkpoint=False))
         # a group of candidates, each on its own batch (random search) or on one (CMA-ES)
         self.cost_of_gain_group = jit(jax.vmap(cost))
         self.cost_of_candidates = jit(jax.vmap(cost, in_axes=(0, None)))
