@@ -408,8 +408,8 @@ def test_a_diverged_training_step_returns_to_the_best_gains_with_half_the_step(t
     np.testing.assert_array_equal(leaves(calls[3]), leaves(state["best_u"]))
     full = leaves(calls[1]) - leaves(calls[0])         # Adam's first steps: -lr sign(g)
     half = leaves(state["u"]) - leaves(calls[3])
-    np.testing.assert_allclose(full, -TUNE_RUN.lr, rtol=1e-6)
-    np.testing.assert_allclose(half, -TUNE_RUN.lr / 2, rtol=1e-3)
+    np.testing.assert_allclose(full, -tuner.opts.lr, rtol=1e-6)
+    np.testing.assert_allclose(half, -tuner.opts.lr / 2, rtol=1e-3)
 
 
 @pytest.mark.slow

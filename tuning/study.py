@@ -55,6 +55,17 @@ BASELINES = ("cma_es", "random_search")
 #: runs written before them still resume
 LATER_FIELDS = {"risk": "mean", "baselines": BASELINES, "verify": 1024,
                 "baseline_seconds": None, "tail_screen": True}
+#: Adam's default learning rate, with and without a torque limit (BENCHMARKS.md, "Both tasks
+#: measured again"). With the limit the gradient is the surrogate's (objective.py), whose
+#: minimum is not the clipped plant's, and larger steps leave it (0.2 diverges on it); without
+#: it the gradient is exact and 0.3 gets three times closer to CMA-ES at equal time.
+LR_WITH_LIMIT, LR_WITHOUT_LIMIT = 0.1, 0.3
+
+
+def default_lr(torque_limit: float) -> float:
+    return LR_WITH_LIMIT if torque_limit > 0 else LR_WITHOUT_LIMIT
+
+
 #: points of each method's held-out cost-against-time curve (each costs one held-out
 #: evaluation, outside the methods' budgets)
 CURVE_POINTS = 5
@@ -71,7 +82,7 @@ class TuneSpec(study.ConfiguredSpec):
     no_budget: bool = False                 # tune without a settling-time budget
     bound: str = "paper"                    # the budget's bound: "paper" | "exact"
     torque_limit: float = 50.0              # N m; 0: none
-    lr: float = 0.1                         # Adam learning rate
+    lr: float | None = None                 # Adam learning rate; None: default_lr(...)
     t_final: float = 0.5                    # horizon, s
     e0: float = 0.3                         # initial error ball radius, rad
     de0: float = 0.3                        # initial error-rate radius, rad/s
@@ -103,7 +114,8 @@ class TuneSpec(study.ConfiguredSpec):
         study.check_choice(self.bound, "bound", ("paper", "exact"), "bound")
         for name in ("torque_limit", "e0", "de0", "effort_weight", "variation_weight"):
             study.check_number(getattr(self, name), name, at_least=0)
-        study.check_number(self.lr, "lr", above=0)
+        if self.lr is not None:
+            study.check_number(self.lr, "lr", above=0)
         study.check_number(self.t_final, "t_final", above=0)
         if self.limit_weight is not None:
             study.check_number(self.limit_weight, "limit_weight", at_least=0)
@@ -123,6 +135,13 @@ class TuneSpec(study.ConfiguredSpec):
             study.fail("tail_screen", f"expected true or false, got {self.tail_screen!r}")
         if self.baseline_seconds is not None:
             study.check_number(self.baseline_seconds, "baseline_seconds", above=0)
+
+    def resolved(self) -> "TuneSpec":
+        """This spec with the task's default learning rate filled in (:func:`default_lr`),
+        as the run's manifest and its tuner take it."""
+        if self.lr is not None:
+            return self
+        return dataclasses.replace(self, lr=default_lr(self.torque_limit))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -185,6 +204,7 @@ def build_tuner(spec: TuneSpec, cfg: dict):
                                             force=spec.force,
                                             force_amplitude=spec.force_amplitude,
                                             plant_error=spec.plant_error)
+    spec = spec.resolved()
     opts = TunerOptions(steps=spec.steps, batch=spec.batch, seed=spec.seed, lr=spec.lr,
                         budget=budget, bound_kind=spec.bound,
                         fresh_batches=not spec.fixed_batch, val_every=spec.val_every,
@@ -215,6 +235,7 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     """Tune the gains of ``spec`` into ``out_dir`` (resumed when ``spec.resume`` and the
     folder holds the same run); progress lines go to ``log``."""
     spec.check()
+    spec = spec.resolved()
     cfg = resolved_config(spec)
     kind = cfg["controller"]["kind"]
     if not controllers.lookup(kind).has_fixed_time_gains:

@@ -2,7 +2,7 @@
 (``ftsmc_tuning.study``: the options are the fields of ``TuneSpec``)."""
 from __future__ import annotations
 
-from ftsmc_tuning.study import TuneSpec, run_tune
+from ftsmc_tuning.study import LR_WITH_LIMIT, LR_WITHOUT_LIMIT, TuneSpec, run_tune
 
 from . import add_config_options, spec_from_args
 
@@ -23,7 +23,9 @@ def add_arguments(p):
                    f"exact one: paper | exact ({D.bound})")
     p.add_argument("--torque-limit", type=float, default=D.torque_limit,
                    help=f"N m ({D.torque_limit:g}; 0 = none)")
-    p.add_argument("--lr", type=float, default=D.lr, help=f"Adam learning rate ({D.lr:g})")
+    p.add_argument("--lr", type=float, default=D.lr,
+                   help=f"Adam learning rate ({LR_WITH_LIMIT:g} with a torque limit, "
+                   f"{LR_WITHOUT_LIMIT:g} without)")
     p.add_argument("--t-final", type=float, default=D.t_final,
                    help=f"horizon, s ({D.t_final:g})")
     p.add_argument("--e0", type=float, default=D.e0, help="initial error ball radius, rad")
