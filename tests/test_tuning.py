@@ -174,7 +174,7 @@ def test_tuners_of_equal_settings_share_their_programs_and_nothing_else(tuned):
     their own programs."""
     import dataclasses
 
-    from ftsmc_tuning.study import build_tuner, resolved_config
+    from ftsmc_tuning.study import LR_WITH_LIMIT, LR_WITHOUT_LIMIT, build_tuner, resolved_config
 
     a, b = (build_tuner(TUNE_RUN, resolved_config(TUNE_RUN))[0] for _ in range(2))
     assert a is not b and a.value_and_grad is b.value_and_grad
@@ -185,6 +185,10 @@ def test_tuners_of_equal_settings_share_their_programs_and_nothing_else(tuned):
     other = dataclasses.replace(TUNE_RUN, torque_limit=0.0)
     c, _ = build_tuner(other, resolved_config(other))
     assert c.value_and_grad is not a.value_and_grad and c.limit_weight == 0.0
+    # Adam's step by task unless --lr is given (tuning.study.default_lr)
+    assert (a.opts.lr, c.opts.lr) == (LR_WITH_LIMIT, LR_WITHOUT_LIMIT)
+    given = dataclasses.replace(other, lr=0.05)
+    assert build_tuner(given, resolved_config(given))[0].opts.lr == 0.05
 
 
 @pytest.mark.slow

@@ -58,7 +58,8 @@ LATER_FIELDS = {"risk": "mean", "baselines": BASELINES, "verify": 1024,
 #: Adam's default learning rate, with and without a torque limit (BENCHMARKS.md, "Both tasks
 #: measured again"). With the limit the gradient is the surrogate's (objective.py), whose
 #: minimum is not the clipped plant's, and larger steps leave it (0.2 diverges on it); without
-#: it the gradient is exact and 0.3 gets three times closer to CMA-ES at equal time.
+#: it the gradient is exact, and at 0.3 it ties with CMA-ES at equal time (at 0.1 it lost
+#: 1.35-2.29x).
 LR_WITH_LIMIT, LR_WITHOUT_LIMIT = 0.1, 0.3
 
 
