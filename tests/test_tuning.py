@@ -270,7 +270,7 @@ def test_manifest_keeps_the_keys_runs_were_resumed_with(tmp_path, capsys):
 
     from ftsmc_experiments.cli import build_parser
     from ftsmc_tuning.parametrize import PARAMETRIZATION
-    from ftsmc_tuning.study import MANIFEST, manifest, resolved_config
+    from ftsmc_tuning.study import LR_WITH_LIMIT, MANIFEST, manifest, resolved_config
 
     first_options = TUNE[:TUNE.index("--baselines")]     # the options the first version had
     args = build_parser().parse_args([*first_options, "--out", "unused", "--set",
@@ -285,6 +285,10 @@ def test_manifest_keeps_the_keys_runs_were_resumed_with(tmp_path, capsys):
                                                                   "parametrization"}
     parsed = json.loads(json.dumps({k: getattr(args, k) for k in FIRST_MANIFEST_KEYS - {"config"}},
                                    default=list))
+    # --lr now defaults to the task's rate; the manifest holds the rate used (the first
+    # version's parsed default, 0.1, with the torque limit), so those runs still resume
+    assert parsed["lr"] is None
+    parsed["lr"] = LR_WITH_LIMIT
     assert got == {**parsed, "parametrization": PARAMETRIZATION, "config": cfg}
     assert cfg["controller"]["k1"] == [40.0, 20.0] and cfg["simulation"]["t_final"] == 0.03
 

@@ -175,6 +175,7 @@ def manifest(spec: TuneSpec, cfg: dict) -> dict:
     checkpointed parameters mean other gains under this one. The configuration comes
     last: a resume that changed ``--t-final`` is refused naming ``t_final``, not the
     configuration it also changed."""
+    spec = spec.resolved()      # the learning rate used, as the first version wrote it
     plain = {k: v for k, v in study.as_plain(spec).items() if k not in ("resume", "config")
              and not (k in LATER_FIELDS and v == study.as_plain(LATER_FIELDS[k])
                       # a tail-risk run written before tail screening did not screen:
