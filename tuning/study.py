@@ -237,7 +237,6 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     """Tune the gains of ``spec`` into ``out_dir`` (resumed when ``spec.resume`` and the
     folder holds the same run); progress lines go to ``log``."""
     spec.check()
-    spec = spec.resolved()
     cfg = resolved_config(spec)
     kind = cfg["controller"]["kind"]
     if not controllers.lookup(kind).has_fixed_time_gains:
