@@ -16,8 +16,9 @@ A method is an :class:`EmbeddedPair`::
 * ``error_order``: the order of the error estimate plus one, the ``k`` of the PI step-size
   rule ``h * norm^(-0.7/k) * norm_prev^(0.4/k)``.
 
-``ftsmc_jax.adaptive`` does the rest (error norm, acceptance, step sizes, samples, metrics,
-flags). Two methods:
+An explicit pair forms its stages' states with :func:`_stage_state` (stored once in a
+study's queue). ``ftsmc_jax.adaptive`` does the rest (error norm, acceptance, step sizes,
+samples, metrics, flags). Two methods:
 
 * ``dopri5``: Dormand and Prince (1980), RK5(4)7M, explicit, with Hairer's 4th-order
   continuous extension; six evaluations of the loop per step.
@@ -37,6 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
+
+from ._fusion import materialize
 
 
 class PairStep(NamedTuple):
@@ -66,6 +69,18 @@ def _axpy(base, terms):
             out = out + a * k
         return out
     return jax.tree_util.tree_map(one, base, *[k for _, k in terms])
+
+
+def _stage_state(base, terms):
+    """An explicit stage's state ``base + sum_i a_i k_i`` (:func:`_axpy`), stored once
+    (``_fusion.materialize``) for the kernels that read it; the values are the same.
+
+    A stage's state is a chain of cheap multiply-adds over the stages before it, so XLA's
+    fusion copies it into each kernel of the right-hand side that reads it, and the last
+    stage's (the step's solution) into the error norm, the metrics and the carry as well.
+    Stored, a study's queue of dopri5 lanes (which traces with values stored) runs ~1.08x
+    faster per attempt (BENCHMARKS.md, optimisation log 42); elsewhere this is the sum."""
+    return jax.tree_util.tree_map(materialize, _axpy(base, terms))
 
 
 def _zeros_like(tree):
@@ -108,7 +123,7 @@ def dopri5_step(rhs, t, y, h, k1, warp=None) -> PairStep:
     ks = [weigh(0.0, k1)]
     y1 = out1 = k_end = None
     for i in range(1, 7):
-        yi = _axpy(y, [(h * a, ks[j]) for j, a in enumerate(_A[i]) if a != 0.0])
+        yi = _stage_state(y, [(h * a, ks[j]) for j, a in enumerate(_A[i]) if a != 0.0])
         ki, out = rhs(t + place(_C[i]) * h, yi)
         ks.append(weigh(_C[i], ki))
         if i == 6:

@@ -55,6 +55,56 @@ def test_a_materialized_value_is_computed_once_for_all_consumers():
     assert _sincos_passes(lambda v: consumers(materialize(fm.sincos(v)[0])), x) == plain
 
 
+def test_a_stage_state_is_computed_once_for_the_kernels_that_read_it():
+    # A dopri5 step whose right-hand side reads its state in three kernels (reductions over
+    # different axes). With values stored, the sums of stage 5 (its first coefficient,
+    # 9017/3168) are computed in one kernel; plain, XLA copies them into every kernel that
+    # reads them. The step's values are the same bits either way.
+    from ftsmc_jax.embedded_pairs import _A, dopri5_step
+
+    def rhs(t, y):
+        return jnp.sum(y, axis=0)[None, :] + jnp.sum(y * y, axis=1)[:, None] + jnp.max(y), None
+
+    def step(store):
+        def f(y, h):
+            with shared_values_stored(store):
+                return dopri5_step(rhs, 0.0, y, h, rhs(0.0, y)[0]).y1
+        return jax.jit(f)
+
+    y = jnp.asarray(np.random.default_rng(3).normal(size=(4, 8)))
+    coefficient = "constant(%.17g)" % _A[5][0]
+
+    def copies(store):
+        return step(store).lower(y, 0.1).compile().as_text().count(coefficient)
+
+    assert copies(True) == 1 < copies(False)
+    np.testing.assert_array_equal(np.asarray(step(True)(y, 0.1)), np.asarray(step(False)(y, 0.1)))
+
+
+def test_a_study_queue_hands_each_stage_its_state_stored():
+    # The queue traces its attempts with values stored (ftsmc_jax.lane_queue): each of
+    # dopri5's six evaluations in the chart must read its state from a stored value, not
+    # from the stage's sums (~1.08x per attempt, BENCHMARKS.md, optimisation log 42).
+    from ftsmc_jax import build_setup, resolve_config
+    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+    from ftsmc_jax.simulator import adaptive_pieces
+
+    cfg = resolve_config(values={"simulation.t_final": 0.02})
+    setup = build_setup(cfg)
+    scenario, _ = draw_scenario(ScenarioDistribution.from_config(cfg), setup.system, 5, 0)
+    loop = adaptive_pieces(setup)
+    carry = loop.start(setup.system, scenario)
+    jaxpr = jax.make_jaxpr(stored(lambda c: loop.attempt(setup.system, scenario, c)[0]))(
+        carry).jaxpr
+    producer = {v: e.primitive.name for e in jaxpr.eqns for v in e.outvars}
+    stages = [e for e in jaxpr.eqns
+              if e.primitive.name == "jit" and e.params["name"] == "chart_rhs"]
+    n_state = len(jax.tree_util.tree_leaves(carry.y))
+    assert len(stages) == 6
+    for e in stages:      # the state is chart_rhs's last argument
+        assert [producer.get(v) for v in e.invars[-n_state:]] == ["custom_jvp_call"] * n_state
+
+
 def test_the_arm_terms_agree_with_values_stored_or_not():
     # stored: the polynomial sincos and angle addition; not: XLA's sin/cos of q1, q2, q1 + q2
     from ftsmc_jax.arm import paper_arm, two_link_terms
