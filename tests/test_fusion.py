@@ -55,6 +55,17 @@ def test_a_materialized_value_is_computed_once_for_all_consumers():
     assert _sincos_passes(lambda v: consumers(materialize(fm.sincos(v)[0])), x) == plain
 
 
+def _short_default_run():
+    """The default configuration's setup over 0.02 s and one of its scenarios."""
+    from ftsmc_jax import build_setup, resolve_config
+    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
+
+    cfg = resolve_config(values={"simulation.t_final": 0.02})
+    setup = build_setup(cfg)
+    scenario, _ = draw_scenario(ScenarioDistribution.from_config(cfg), setup.system, 5, 0)
+    return setup, scenario
+
+
 def test_a_stage_state_is_computed_once_for_the_kernels_that_read_it():
     # A dopri5 step whose right-hand side reads its state in three kernels (reductions over
     # different axes). With values stored, the sums of stage 5 (its first coefficient,
@@ -85,13 +96,9 @@ def test_a_study_queue_hands_each_stage_its_state_stored():
     # The queue traces its attempts with values stored (ftsmc_jax.lane_queue): each of
     # dopri5's six evaluations in the chart must read its state from a stored value, not
     # from the stage's sums (~1.08x per attempt, BENCHMARKS.md, optimisation log 42).
-    from ftsmc_jax import build_setup, resolve_config
-    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
     from ftsmc_jax.simulator import adaptive_pieces
 
-    cfg = resolve_config(values={"simulation.t_final": 0.02})
-    setup = build_setup(cfg)
-    scenario, _ = draw_scenario(ScenarioDistribution.from_config(cfg), setup.system, 5, 0)
+    setup, scenario = _short_default_run()
     loop = adaptive_pieces(setup)
     carry = loop.start(setup.system, scenario)
     jaxpr = jax.make_jaxpr(stored(lambda c: loop.attempt(setup.system, scenario, c)[0]))(
@@ -163,13 +170,9 @@ def _nested_calls(jaxpr, found=None):
 def test_the_loop_is_traced_once_per_piece():
     # an error-controlled run calls the right-hand side in each of its six stages, at the
     # start and in the chart's entry: one trace serves them all (it was one per call)
-    from ftsmc_jax import build_setup, resolve_config
-    from ftsmc_jax.scenarios import ScenarioDistribution, draw_scenario
     from ftsmc_jax.simulator import simulator
 
-    cfg = resolve_config(values={"simulation.t_final": 0.02})
-    setup = build_setup(cfg)
-    scenario, _ = draw_scenario(ScenarioDistribution.from_config(cfg), setup.system, 5, 0)
+    setup, scenario = _short_default_run()
     calls = _nested_calls(jax.make_jaxpr(simulator(setup))(setup.system, scenario).jaxpr)
     for name in ("closed_loop_parts", "chart_rhs", "reference", "_sincos"):
         assert len(calls[name]) >= 6, (name, len(calls[name]))
