@@ -48,10 +48,11 @@ def test_reaching_time_equals_the_exact_integral_of_the_reaching_law():
 
     # rtol 1e-8: on the ideal plant the loop ends on the non-Lipschitz point e = S = 0, where
     # the default 1e-10 takes ~3e5 steps per simulated second (docs/model.md §6). Horizon
-    # 0.25 s: the exact reaching bound of (9) at the paper's gains is 0.136 s, so every start
+    # 0.15 s: the exact reaching bound of (9) at the paper's gains is 0.136 s, so every start
     # reaches inside it (asserted: never_reached == 0), and the runs stop before e = S = 0,
-    # where the steps are smallest (1 s cost twice the time, the same errors)
-    spec = FixedTimeSpec(n=8, e0_max=3.0, t_final=0.25, controllers=("ftsmc",),
+    # where the steps are smallest (0.25 s cost 1.3x the time and 1 s twice that, with the
+    # same errors)
+    spec = FixedTimeSpec(n=8, e0_max=3.0, t_final=0.15, controllers=("ftsmc",),
                          overrides=tuple(DOPRI5 + ["simulation.rtol=1e-8"]))
     result = fixed_time_study(spec, log=lambda s: None)
     run = result["runs"]["ftsmc/ideal"]
