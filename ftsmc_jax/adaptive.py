@@ -7,8 +7,9 @@ step-size controller, per trajectory (docs/model.md §6).
 step of the pair (Dormand–Prince: order 5, with the embedded order-4 solution for the error
 estimate), measures the error norm ``RMS(err / (atol + rtol max(|y0|, |y1|)))`` over the whole
 state (arm, velocity filter, network weights), accepts the step when the norm is <= 1 and
-proposes the next step by the PI rule of Hairer, Nørsett and Wanner (II.4) / diffrax (``h *
-safety * norm^(-0.7/k) * norm_prev^(0.4/k)``, k the pair's error order). A rejected step is
+proposes the next step by the PI rule of Hairer's DOPRI5 code (``h * safety * norm^(-0.85/k) *
+norm_prev^(0.2/k)``, k the pair's error order; for Dormand–Prince ``norm^(-0.17)
+norm_prev^0.04``, the code's BETA = 0.04). A rejected step is
 retried from the same state with a smaller step. A step across a kink of the loop (a
 zero crossing of the controller's ``kinks``, for the FTSMC laws S and e, where sig(.)^a is only
 Hoelder-continuous, and with a torque limit a joint's commanded torque reaching it:
@@ -88,8 +89,13 @@ class Tolerances:
     h_first: float = 1e-9
     h_min: float = 1e-14
     safety: float = 0.9
-    pi_integral: float = 0.7     # the PI rule's exponents times k (the method's error order)
-    pi_proportional: float = 0.4
+    # The PI rule's exponents times k (the method's error order): those of Hairer's DOPRI5 code.
+    # Its steady state (safety norm^(-0.13) = 1) is an error norm of 0.44; Gustafsson's 0.7 and
+    # 0.4 settle at 0.17 and took 1.15x the attempts on 192 of the default study's scenarios,
+    # for trajectory errors within 1.4x of these either way (docs/model.md, "Error-controlled
+    # integration").
+    pi_integral: float = 0.85
+    pi_proportional: float = 0.2
     factor_min: float = 0.2
     factor_max: float = 10.0
 

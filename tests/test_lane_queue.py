@@ -14,9 +14,9 @@ from ftsmc_jax.simulator import adaptive_pieces, simulator
 N, LANES = 7, 3
 # a step budget inside the spread of the attempts these 7 trajectories need over 0.02 s, so
 # that some stop on it and some finish (checked below), and in a gap of that spread, away
-# from every count (measured: 407, 432, 440, 445, 458 | 507, 539), since a lane's last-bit
+# from every count (measured: 312, 342, 350, 353, 364 | 393, 421), since a lane's last-bit
 # differences move a count by an attempt or two
-MAX_STEPS = 480
+MAX_STEPS = 378
 
 
 @pytest.fixture(scope="module")
