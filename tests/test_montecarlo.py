@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import jax
@@ -41,11 +42,30 @@ def _subprocess(args, devices=1, **kw):
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
 
 
+#: what the reference study's kept trajectories saw: the thread that computed their first pass,
+#: the chunk files written by then, and what the merge was given
+KEPT_SEEN = {}
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("mc") / "one_chunk"
-    assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--workers", "1",
-                 "--out", str(out)]) == 0
+    first_pass, kept = StudyRunner.kept_first_pass, StudyRunner.kept_trajectories
+
+    def recorded_first_pass(runner):
+        KEPT_SEEN.setdefault("threads", []).append(threading.current_thread())
+        KEPT_SEEN["chunks_at_start"] = len(list(runner.chunk_dir.glob("chunk_*.npz")))
+        return first_pass(runner)
+
+    def recorded_kept(runner, redo=None, first=None):
+        KEPT_SEEN["given"] = first is not None
+        return kept(runner, redo, first)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(StudyRunner, "kept_first_pass", recorded_first_pass)
+        mp.setattr(StudyRunner, "kept_trajectories", recorded_kept)
+        assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--workers", "1",
+                     "--out", str(out)]) == 0
     return out
 
 
@@ -65,6 +85,16 @@ def test_writes_results_and_figures(reference):
     assert 0 <= summary["failure"]["rate"] <= 1
     for name in ("distributions.png", "settling_vs_e0.png", "trajectories.png"):
         assert (reference / name).stat().st_size > 1000
+
+
+def test_the_kept_trajectories_are_simulated_beside_the_chunks(reference):
+    """The figures' full trajectories need no chunk: their first pass runs once, on a thread of
+    its own that starts before any chunk is written, and the merge uses it instead of
+    simulating them again after the last chunk."""
+    threads = KEPT_SEEN["threads"]
+    assert len(threads) == 1 and threads[0] is not threading.main_thread()
+    assert KEPT_SEEN["chunks_at_start"] == 0
+    assert KEPT_SEEN["given"]
 
 
 def test_chunk_size_and_workers_do_not_change_the_results(reference, tmp_path):
