@@ -90,10 +90,10 @@ class Tolerances:
     h_min: float = 1e-14
     safety: float = 0.9
     # The PI rule's exponents times k (the method's error order): those of Hairer's DOPRI5 code.
-    # Its steady state (safety norm^(-0.13) = 1) is an error norm of 0.44; Gustafsson's 0.7 and
-    # 0.4 settle at 0.17 and took 1.15x the attempts on 192 of the default study's scenarios,
-    # for trajectory errors within 1.4x of these either way (docs/model.md, "Error-controlled
-    # integration").
+    # For Dormand-Prince (k = 5) the steady state (safety norm^(-0.13) = 1) is an error norm of
+    # 0.44, for RODAS (k = 4) 0.52. Gustafsson's 0.7 and 0.4 settle at 0.17 (k = 5) and took
+    # 1.15x the attempts on 192 of the default study's scenarios, for trajectory errors within
+    # 1.4x of these either way (docs/model.md, "Error-controlled integration").
     pi_integral: float = 0.85
     pi_proportional: float = 0.2
     factor_min: float = 0.2

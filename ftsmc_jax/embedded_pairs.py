@@ -14,7 +14,7 @@ A method is an :class:`EmbeddedPair`::
   reuse it as the next step's first stage and the metrics have the signals at the step's end;
 * ``dense``: whatever the method's interpolant needs;
 * ``error_order``: the order of the error estimate plus one, the ``k`` of the PI step-size
-  rule ``h * norm^(-0.7/k) * norm_prev^(0.4/k)``.
+  rule ``h * 0.9 * norm^(-0.85/k) * norm_prev^(0.2/k)`` (``adaptive.Tolerances``).
 
 An explicit pair forms its stages' states with :func:`_stage_state` (stored once in a
 study's queue). ``ftsmc_jax.adaptive`` does the rest (error norm, acceptance, step sizes,
