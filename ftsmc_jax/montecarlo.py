@@ -16,9 +16,9 @@ Within a process, ``workers`` chunks are computed at once, one Python thread eac
 one per core and device). XLA runs an error-controlled slice on one core (its lane queue is
 a loop over 64 lanes, too small to split), so a second chunk in flight is what keeps the
 second core busy: measured on this project's 2-core machine, 1.9-2.3x (BENCHMARKS.md,
-optimisation log). The figures' full trajectories of the first ``keep`` scenarios depend on no
-chunk, so process 0 computes them on one more thread while the chunks run: their program's
-compilation then overlaps the slice program's, instead of following the last chunk.
+optimisation log). The program of the figures' full trajectories (the first ``keep``
+scenarios) depends on no chunk, so process 0 compiles it on one more thread while the slice
+program compiles, instead of after the last chunk.
 
 Results are a function of (configuration, distribution, seed, n) only, never of the chunk
 size, the device count, the number of workers or the number of processes: each scenario's
@@ -180,12 +180,12 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
     study.enable_precision()
     log = log or (lambda line: None)
     runner = StudyRunner(cfg, spec, out_dir)
-    # The merge's kept trajectories need no chunk: computed beside them, they take the core
-    # that the slice program's compilation leaves idle (BENCHMARKS.md, optimisation log 51).
-    side = first_pass = None
+    # The merge's kept trajectories need no chunk: their program compiles on the core that
+    # the slice program's compilation leaves idle (BENCHMARKS.md, optimisation log 51).
+    side = kept_program = None
     if spec.process_id == 0 and runner.keep:
         side = concurrent.futures.ThreadPoolExecutor(1)
-        first_pass = side.submit(runner.kept_first_pass)
+        kept_program = side.submit(runner.kept_program)
     start = time.perf_counter()
     try:
         computed = runner.run_my_chunks(progress=_progress_printer(runner, log))
@@ -198,7 +198,7 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
             f"{sim_s:.0f} s; process 0 merges")
         return MonteCarloResult(Path(out_dir), spec.n, computed, None, None)
     runner.wait_for_all(spec.wait)
-    summary = runner.merge(sim_s, computed, first_pass.result() if first_pass else None)
+    summary = runner.merge(sim_s, computed, kept_program.result() if kept_program else None)
     log(f"ftsmc montecarlo: wrote {out_dir}/scenarios.csv, summary.json and figures "
         f"({spec.n} scenarios)")
     remedy = summary.get("integration", {}).get("remedy")
@@ -572,22 +572,22 @@ class StudyRunner:
                                "count": ki, "rate": ki / self.n,
                                "ci95": list(wilson_interval(ki, self.n))}}
 
-    def kept_first_pass(self):
-        """The trajectories of the first ``keep`` scenarios by the configured method, before
-        any stiff rerun (a function of the configuration alone, so computed while the chunks
-        run)."""
+    def kept_program(self):
+        """The compiled program of the first ``keep`` scenarios' full trajectories by the
+        configured method (a function of the configuration alone, so compiled while the
+        slice program compiles)."""
         indices = jnp.arange(self.keep, dtype=jnp.int32)
-        _, traj = self._study_fn(save=True)(self.setup.system, indices)
-        return jax.block_until_ready(traj)
+        return self._study_fn(save=True).lower(self.setup.system, indices).compile()
 
-    def kept_trajectories(self, redo=None, first_pass=None) -> dict | None:
+    def kept_trajectories(self, redo=None, program=None) -> dict | None:
         """Every signal of the first ``keep`` scenarios (for the figures); those where
         ``redo`` (the ``stiff_rerun`` column) from the stiff fallback, as in the study;
-        ``first_pass``: :meth:`kept_first_pass`, if already computed."""
+        ``program``: :meth:`kept_program`, if already compiled."""
         if self.keep == 0:
             return None
         indices = jnp.arange(self.keep, dtype=jnp.int32)
-        traj = self.kept_first_pass() if first_pass is None else first_pass
+        run = program if program is not None else self._study_fn(save=True)
+        _, traj = run(self.setup.system, indices)
         fallback = stiff_fallback(self.setup)
         if fallback is not None and redo is not None and np.any(redo[:self.keep]):
             _, again = self._study_fn(save=True, setup=fallback)(self.setup.system, indices)
@@ -598,9 +598,9 @@ class StudyRunner:
             out[f.name] = np.asarray(getattr(traj.outputs, f.name))
         return out
 
-    def merge(self, simulation_s: float, computed_chunks: int, kept_first_pass=None) -> dict:
+    def merge(self, simulation_s: float, computed_chunks: int, kept_program=None) -> dict:
         """Write ``scenarios.csv``, ``summary.json``, the figures and ``run_info.json``;
-        returns the summary (``kept_first_pass``: see :meth:`kept_trajectories`)."""
+        returns the summary (``kept_program``: :meth:`kept_program`, if already compiled)."""
         from ._output import write_json
         from .montecarlo_figures import write_figures
 
@@ -609,7 +609,7 @@ class StudyRunner:
         write_text_atomic(self.out / "scenarios.csv", self.csv_text(data))
         write_text_atomic(self.out / "summary.json",
                           json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        kept = self.kept_trajectories(data.get("stiff_rerun"), kept_first_pass)
+        kept = self.kept_trajectories(data.get("stiff_rerun"), kept_program)
         figures = write_figures(self.out, data, summary, kept, self.failed(data))
         steps = (float(np.mean(data["accepted_steps"] + data["rejected_steps"]))
                  if "inaccurate" in data else self.setup.grid.n_steps)

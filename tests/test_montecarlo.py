@@ -42,27 +42,27 @@ def _subprocess(args, devices=1, **kw):
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)
 
 
-#: what the reference study's kept trajectories saw: the thread that computed their first pass,
-#: the chunk files written by then, and what the merge was given
+#: what the reference study's kept trajectories saw: the thread that compiled their program, the
+#: chunk files written by then, and whether the merge was given the program
 KEPT_SEEN = {}
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("mc") / "one_chunk"
-    first_pass, kept = StudyRunner.kept_first_pass, StudyRunner.kept_trajectories
+    program, kept = StudyRunner.kept_program, StudyRunner.kept_trajectories
 
-    def recorded_first_pass(runner):
+    def recorded_program(runner):
         KEPT_SEEN.setdefault("threads", []).append(threading.current_thread())
         KEPT_SEEN["chunks_at_start"] = len(list(runner.chunk_dir.glob("chunk_*.npz")))
-        return first_pass(runner)
+        return program(runner)
 
-    def recorded_kept(runner, redo=None, first=None):
-        KEPT_SEEN["given"] = first is not None
-        return kept(runner, redo, first)
+    def recorded_kept(runner, redo=None, compiled=None):
+        KEPT_SEEN["given"] = compiled is not None
+        return kept(runner, redo, compiled)
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(StudyRunner, "kept_first_pass", recorded_first_pass)
+        mp.setattr(StudyRunner, "kept_program", recorded_program)
         mp.setattr(StudyRunner, "kept_trajectories", recorded_kept)
         assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--workers", "1",
                      "--out", str(out)]) == 0
@@ -87,10 +87,10 @@ def test_writes_results_and_figures(reference):
         assert (reference / name).stat().st_size > 1000
 
 
-def test_the_kept_trajectories_are_simulated_beside_the_chunks(reference):
-    """The figures' full trajectories need no chunk: their first pass runs once, on a thread of
-    its own that starts before any chunk is written, and the merge uses it instead of
-    simulating them again after the last chunk."""
+def test_the_kept_trajectories_program_compiles_beside_the_slice_program(reference):
+    """The figures' full trajectories need no chunk: their program compiles once, on a thread
+    of its own that starts before any chunk is written, and the merge runs it instead of
+    compiling it after the last chunk."""
     threads = KEPT_SEEN["threads"]
     assert len(threads) == 1 and threads[0] is not threading.main_thread()
     assert KEPT_SEEN["chunks_at_start"] == 0
