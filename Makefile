@@ -32,7 +32,7 @@ test: $(TEST_STAMP)
 test-fast: $(TEST_STAMP)
 	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not slow and not reference"
 
-# The simulator against scipy on 26 cases (computes the references: ~25 min on 2 cores; set
+# The simulator against scipy on 26 cases (~45 min on 2 cores with the references computed; set
 # FTSMC_REFERENCE_CACHE to a folder to keep them).
 test-reference: $(TEST_STAMP)
 	FTSMC_TEST_CACHE=$(CURDIR)/.jit-cache $(BIN)/python -m pytest -q -s -m reference

@@ -54,7 +54,7 @@ class FixedTimeSpec(study.ConfiguredSpec):
         study.check_number(self.t_final, "t_final", above=0)
         study.check_number(self.band, "band", above=0)
         study.check_number(self.reach_band, "reach_band", above=0)
-        study.check_int(self.seed, "seed", minimum=0)
+        study.check_int(self.seed, "seed", minimum=0, maximum=study.SEED_MAX)
         if not self.controllers:
             study.fail("controllers", "name at least one controller")
         for kind in self.controllers:
@@ -201,7 +201,8 @@ def _sentence(r, b) -> str:
             + ", ".join(f"{x:.3f}" for x in r["sup_settling_over_exact_T1_plus_T2"])
             + " x the exact T1* + T2*")
     if r["not_settled"]:
-        text += f"; {r['not_settled']} runs did not settle within the horizon"
+        text += (f"; {r['not_settled']} run{'s' * (r['not_settled'] != 1)} did not settle "
+                 "within the horizon")
     # the slope matters for a law without a fixed-time bound (it grows with |e0|)
     if "settling_slope" in r and not controllers.lookup(r["controller"]).has_fixed_time_gains:
         sl = r["settling_slope"]

@@ -146,8 +146,9 @@ def start_figure(path, a, title, window=(0.0, 1.0)):
     _save(fig, path)
 
 
-def ablation_figure(path, rows, title):
-    """Bar chart of the steady-state error per joint for each ablation run (log scale)."""
+def ablation_figure(path, rows, title, window):
+    """Bar chart of the steady-state error per joint for each ablation run (log scale);
+    ``window``: the length (s) of the run's end that the error is averaged over."""
     labels = [r[0] for r in rows]
     values = np.array([r[1] for r in rows])
     n = values.shape[1]
@@ -158,7 +159,7 @@ def ablation_figure(path, rows, title):
                 label=f"joint {i + 1}")
     ax.set_yticks(y, labels, fontsize=8)
     ax.set_xscale("log")
-    ax.set_xlabel("steady-state error, mean |e| over the last 10 s (rad)")
+    ax.set_xlabel(f"steady-state error, mean |e| over the last {window:g} s (rad)")
     ax.invert_yaxis()
     ax.grid(alpha=0.3, axis="x", which="both")
     ax.legend(fontsize=8)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 
 # The paper's reported numbers (Table 1 and the text of Section 5; docs/model.md §9).
 PAPER = {
@@ -84,21 +85,27 @@ def evaluate_claims(s: dict) -> list[dict]:
     claims = []
 
     def add(cid, statement, holds, detail):
-        claims.append({"id": cid, "statement": statement, "holds": bool(holds),
-                       "detail": detail})
+        claims.append({"id": cid, "statement": statement,
+                       "holds": None if holds is None else bool(holds), "detail": detail})
+
+    def smaller(p, c):
+        """Whether ``p < c`` on every link; None (undetermined) where a number is missing
+        (NaN: a run flagged and halted before its steady-state window)."""
+        if any(v is None or math.isnan(v) for v in (*p, *c)):
+            return None
+        return all(p[i] < c[i] for i in range(n))
 
     for key, word in (("settling_time", "settles faster"), ("rise_time", "rises faster"),
                       ("steady_state_error", "has a smaller steady-state error")):
         p, c = m["proposed"][key], m["ntsmc"][key]
-        holds = all(p[i] < c[i] for i in range(n))
         add(f"proposed_vs_ntsmc_{key}",
             f"The proposed controller {word} than the comparison [15] on every link.",
-            holds, "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}"
-                             for i in range(n)))
+            smaller(p, c), "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}"
+                                     for i in range(n)))
         p, c = m["proposed_limited"][key], m["ntsmc_limited"][key]
         add(f"limited_proposed_vs_ntsmc_{key}",
             f"With |tau| <= 50 N m, the proposed controller still {word} than [15] on every "
-            "link.", all(p[i] < c[i] for i in range(n)),
+            "link.", smaller(p, c),
             "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}" for i in range(n)))
 
     conv = max(m["proposed"]["convergence_time"])
@@ -231,7 +238,7 @@ def _t3(bounds, theta):
                                              bounds["reaching"]["paper"]))
 
 
-def spec8_items(s: dict) -> list[dict]:
+def model_choices(s: dict) -> list[dict]:
     """Every filled-in choice (docs/model.md §8): what we chose and its measured effect."""
     ab = s["ablation_errors"]
     base = ab["proposed"]

@@ -96,7 +96,7 @@ def summarise(results, cfg) -> dict:
     s["discussions"] = report.discussions(s)
     s["paper_vs_ours"] = [dict(row, discussion=report.discussion_key(row))
                           for row in report.paper_vs_ours(s)]
-    s["spec8"] = report.spec8_items(s)
+    s["model_choices"] = report.model_choices(s)
     return s
 
 
@@ -143,7 +143,8 @@ def run_reproduce(spec: ReproduceSpec, out_dir, log=_log) -> ReproduceResult:
             stage / "fig_ablations.png",
             [(r.label, s["ablation_errors"][r.name]) for r in RUNS
              if "limited" not in r.name and not r.name.startswith("step")],
-            "Steady-state error of every run (the choices of docs/model.md §8)")
+            "Steady-state error of every run\n(the choices of docs/model.md §8)",
+            window=min(base["metrics"]["steady_window"], grid_cfg["t_final"] / 4))
         figures.append("fig_ablations.png")
         (stage / "table1.csv").write_text(report.table1_csv(s["table1"]))
         (stage / "table1.md").write_text(report.table1_markdown(s["table1"]))
@@ -154,7 +155,7 @@ def run_reproduce(spec: ReproduceSpec, out_dir, log=_log) -> ReproduceResult:
         (stage / "report.md").write_text(render(s, base))
     log(f"  wrote {out_dir} in {time.perf_counter() - start:.0f} s: report.md, table1.csv, "
         f"table1.md, results.json, {len(figures)} figures, {len(results)} trajectories")
-    held = sum(c["holds"] for c in s["claims"])
+    held = sum(c["holds"] is True for c in s["claims"])
     log(f"  paper's claims: {held} of {len(s['claims'])} hold (see report.md)")
     return ReproduceResult(Path(out_dir), held, len(s["claims"]), tuple(figures))
 
@@ -166,7 +167,8 @@ def render(s: dict, cfg: dict) -> str:
     m = s["metrics"]
     T = s["bounds"]
     t_final = cfg["simulation"]["t_final"]
-    verdict = {True: "**holds**", False: "**does not hold**"}
+    verdict = {True: "**holds**", False: "**does not hold**",
+               None: "undetermined (a run it needs was flagged)"}
     lines = [
         "# Reproducing Ma et al. (2026), Section 5",
         "",
@@ -238,7 +240,7 @@ def render(s: dict, cfg: dict) -> str:
     lines += _figure_section(s, cfg)
     lines += ["## Choices the paper left open (docs/model.md §8) and their measured effect", "",
               "| item | our choice | effect |", "|---|---|---|"]
-    for it in s["spec8"]:
+    for it in s["model_choices"]:
         lines.append(f"| {it['item']} | {it['choice']} | {it['effect']} |")
     lines += ["", f"Simulation wall time {s['timing']['simulation_s']:.0f} s on "
               "this machine.", ""]

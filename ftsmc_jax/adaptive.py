@@ -44,12 +44,12 @@ Dormand–Prince its seventh stage), is the next step's first, so a step costs s
 of the loop (seven where the torque limit makes the chart change from step to step,
 docs/model.md §6).
 
-A trajectory whose step size collapses is halted early (the *pace check*): every 10,000
-attempts, one that advanced less than 5e-8 s per attempt over them, and at that pace cannot
-reach ``t_final`` within its remaining attempts or within 100,000 more (whichever is fewer,
-so that the check does not depend on the horizon), is flagged ``stalled`` instead of being
-carried to ``max_steps`` (which, in a batch, holds every trajectory of the batch). Measured
-where this happens: the torque-limited loop, where one joint's torque is clipped and the
+A trajectory whose step size collapses is halted early (the *pace check*): one that advanced
+less than 5e-9 s per attempt over its last 10,000 attempts, or less than 5e-8 s per attempt
+over its last 50,000, and at that pace cannot reach ``t_final`` within its remaining attempts
+or within 100,000 more (whichever is fewer, so that the check does not depend on the
+horizon), is flagged ``stalled`` instead of being carried to ``max_steps`` (which, in a
+batch, holds every trajectory of the batch). Measured where this happens: the torque-limited loop, where one joint's torque is clipped and the
 other's is not, becomes stiff (the clipped joint's velocity drives the other joint's torque
 through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5e-10 s) for
 the explicit pair; RODAS, which is L-stable, gets through them (docs/model.md §6).
@@ -124,7 +124,8 @@ class _Carry(NamedTuple):
     """The loop's state between attempts: time, state (in the chart under FSAL), the first
     stage and signals at it (FSAL), the proposed step, the last accepted error norm (PI),
     metric accumulator, statistics, the sample slot or buffer, the index of the next sample,
-    attempts so far, the pace check's mark (t, attempts), halted; whether the next attempt
+    attempts so far, the pace check's marks (t and attempts at the end of the last window, and
+    of the last ``_STALL_WINDOWS`` windows), halted; whether the next attempt
     starts from a kink (the last accepted step ended at one) and whether it is a step sent
     back to end at one (``ftsmc_jax.time_warp``)."""
 
@@ -155,20 +156,29 @@ def error_norm(error, y0, y1, tol: Tolerances):
     return jnp.sqrt(total / count)
 
 
-#: the pace check: every ``_PACE_WINDOW`` attempts, a trajectory that advanced less than
-#: ``_STALL_PACE`` seconds per attempt over the window, and at that pace cannot reach t_final
-#: within its remaining attempts, halts, flagged ``stalled``. At 5e-8 s per attempt one second
-#: of simulated time takes twice the default budget. Transient stiffness passes: two
-#: torque-limited accuracy cases crawl for ~40,000 attempts at ~2.3e-7 s each (with shorter
-#: dips below 1e-7) and then finish (116,000 and 136,000 attempts in all); the stalled cases
-#: run at 5e-10 to 2.3e-8 s per attempt (tests/accuracy_cases.py, measured). A heuristic,
-#: set on those cases: a window of 2000 attempts and 1e-7 s halted one that would finish.
-_PACE_WINDOW, _STALL_PACE = 10_000, 5e-8
+#: the pace check: at the end of every ``_PACE_WINDOW`` attempts, a trajectory that advanced
+#: less than ``_DEEP_STALL_PACE`` seconds per attempt over that window, or less than
+#: ``_STALL_PACE`` over the last ``_STALL_WINDOWS`` windows, and at that pace cannot reach
+#: t_final within its remaining attempts, halts, flagged ``stalled``. At 5e-8 s per attempt
+#: one second of simulated time takes twice the default budget. Transient stiffness passes:
+#: two torque-limited accuracy cases crawl for ~40,000 attempts at ~2.3e-7 s each (with
+#: shorter dips below 1e-7) and then finish (116,000 and 136,000 attempts in all); the stalled
+#: cases run at 5e-10 to 2.3e-8 s per attempt (tests/accuracy_cases.py, measured). Why two
+#: paces: the comparison law [15] on the paper's 40 s crawls for a few thousand attempts each
+#: time e' passes zero slowly, where its sig(e')^(2 - p/q) has an unbounded rate (every ~2.5 s;
+#: measured with the step-size rule of Tolerances, with the check off: 10,000-attempt windows
+#: down to 1.6e-8 s per attempt, 50,000-attempt windows no lower than 1.2e-7; 0.95 to 1.09
+#: million attempts for the 40 s). One window at 5e-8 halted it, so a window alone must be
+#: 10x slower to halt, and the 5e-8 pace must hold for 50,000 attempts. A heuristic, set on
+#: those cases: a window of 2000 attempts and 1e-7 s halted one that would finish.
+_PACE_WINDOW, _DEEP_STALL_PACE = 10_000, 5e-9
+_STALL_PACE, _STALL_WINDOWS = 5e-8, 5
 #: ... and the projection looks at most this many windows ahead, so that the check does not
 #: depend on the horizon: on a 0.05 s run, "cannot reach t_final within max_steps" is false at
 #: 1e-8 s per attempt, and a torque-limited batch crawled on for millions of attempts (measured:
 #: 40 scenarios x 0.05 s, 50 N m, unfinished after 10 min). A crawling trajectory is now halted
-#: within 11 windows unless it is at most 10 windows (< 5 ms at the stall pace) from the end.
+#: within 10 windows of crawling (1 at the deep pace) unless it is at most 10 windows (< 5 ms
+#: at the stall pace) from the end.
 _PACE_GRACE = 10
 
 
@@ -329,7 +339,7 @@ def adaptive_loop(t_final: float, save_every: float,
         no = jnp.asarray(False)
         return _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
                       jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i), no, no, no)
+                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i, zero_t, zero_i), no, no, no)
 
     def attempt(system: System, scenario: Scenario, carry: _Carry, decision=None):
         (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,
@@ -434,15 +444,21 @@ def adaptive_loop(t_final: float, save_every: float,
         t_out = jnp.where(take, jnp.where(t_end - t1 <= 1e-12 * t_final, t_end, t1), t)
         y_next = y1 if fsal else leave(t1, y1)
         # the pace check (module docstring): at the end of each window of attempts
-        t_mark, tries_mark = mark
+        t_mark, tries_mark, t_long, tries_long = mark
         tries1 = tries + active.astype(tries.dtype)
         window_done = active & (tries1 - tries_mark >= _PACE_WINDOW)
-        pace = (t_out - t_mark) / (tries1 - tries_mark).astype(dtype)
-        budget = jnp.minimum(tol.max_steps - tries1, _PACE_GRACE * _PACE_WINDOW)
-        stall = window_done & (pace < _STALL_PACE) & (
-            (t_end - t_out) > pace * budget.astype(dtype))
+        long_done = window_done & (tries1 - tries_long >= _STALL_WINDOWS * _PACE_WINDOW)
+        budget = jnp.minimum(tol.max_steps - tries1, _PACE_GRACE * _PACE_WINDOW).astype(dtype)
+
+        def too_slow(t_from, tries_from, limit):
+            pace = (t_out - t_from) / jnp.maximum(tries1 - tries_from, 1).astype(dtype)
+            return (pace < limit) & ((t_end - t_out) > pace * budget)
+        stall = ((window_done & too_slow(t_mark, tries_mark, _DEEP_STALL_PACE))
+                 | (long_done & too_slow(t_long, tries_long, _STALL_PACE)))
         mark = (jnp.where(window_done, t_out, t_mark),
-                jnp.where(window_done, tries1, tries_mark))
+                jnp.where(window_done, tries1, tries_mark),
+                jnp.where(long_done, t_out, t_long),
+                jnp.where(long_done, tries1, tries_long))
         stats_out = tree_select(take, new_stats, stats.replace(
             rejected=stats.rejected + (active & ~accept).astype(stats.rejected.dtype)))
         stats_out = stats_out.replace(stalled=stats_out.stalled | stall,

@@ -41,13 +41,15 @@ MODEL_ERROR = Rule("must be > -1, the true term is (1 + error) times the nominal
 
 #: the kinds of value a key holds
 NUMBER, INTEGER, CHOICE, PER_JOINT, LIST = "number", "integer", "choice", "per-joint", "list"
+#: the largest random seed: ``jax.random.PRNGKey`` takes a 64-bit integer
+SEED_MAX = 2**63 - 1
 
 
 @dataclasses.dataclass(frozen=True)
 class Key:
     """One configuration key.
 
-    kind: ``number`` (a scalar), ``integer`` (at least ``minimum``), ``choice`` (one of
+    kind: ``number`` (a scalar), ``integer`` (in ``[minimum, maximum]``), ``choice`` (one of
     ``choices``), ``per-joint`` (one number per joint; a scalar applies to every joint) or
     ``list`` (a fixed number of numbers: the default's length). ``rule`` applies to every
     number of the value. ``derive(section)`` computes a ``DERIVED`` default from the other
@@ -61,6 +63,9 @@ class Key:
     rule: Rule | None = None
     choices: tuple = ()
     minimum: int = 0
+    # an integer reaches a jitted program as a 32-bit one (a seed as a 64-bit key): beyond it
+    # the program's argument overflows
+    maximum: int = 2**31 - 1
     unit: str = ""
     help: str = ""
     derive: Callable[[dict], object] | None = None
@@ -75,9 +80,10 @@ class Key:
                                   f"(got {value!r})")
             return value
         if self.kind == INTEGER:
-            if isinstance(value, bool) or not isinstance(value, int) or value < self.minimum:
-                raise ConfigError(f"{where}: must be an integer >= {self.minimum} "
-                                  f"(got {value!r})")
+            if (isinstance(value, bool) or not isinstance(value, int)
+                    or not self.minimum <= value <= self.maximum):
+                raise ConfigError(f"{where}: must be an integer in [{self.minimum}, "
+                                  f"{self.maximum}] (got {value!r})")
             return value
         if self.kind == PER_JOINT:
             if _is_number(value):

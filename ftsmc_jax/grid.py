@@ -9,6 +9,7 @@ keeps ``stiffness * h`` nearly constant until it reaches ``dt``; after that the 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -52,6 +53,10 @@ def _whole_ratio(a, b, what):
     return k
 
 
+#: the most graded steps a grid may take (the default start takes 934)
+MAX_GRADED_STEPS = 10_000_000
+
+
 def time_grid(t_final: float, dt: float, dt_first: float | None = None, growth: float = 1.02,
               save_every: float | None = None) -> TimeGrid:
     """Build the graded grid. ``dt_first=None`` (or ``>= dt``) gives a uniform grid."""
@@ -65,6 +70,14 @@ def time_grid(t_final: float, dt: float, dt_first: float | None = None, growth: 
     t, cell = 0.0, 0          # t is exactly cell * dt whenever a step lands on a boundary
     graded = dt_first is not None and dt_first < dt and growth > 1.0
     if graded:
+        # t_k = dt_first (growth^k - 1) / (growth - 1) until h reaches dt or t reaches t_final:
+        # the count in closed form, so that a growth just above 1 is refused, not looped over
+        t_end = min(t_final, (dt - dt_first) / (growth - 1.0))
+        count = math.log1p(t_end * (growth - 1.0) / dt_first) / math.log(growth)
+        if count > MAX_GRADED_STEPS:
+            raise ValueError(f"simulation.growth: {growth!r} grades the start in ~{count:.3g} "
+                             f"steps (at most {MAX_GRADED_STEPS:.0e}); use a larger growth "
+                             "or dt_first")
         while cell < n_cells:
             h = dt_first + (growth - 1.0) * t
             if h >= dt and t == cell * dt:

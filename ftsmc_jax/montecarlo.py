@@ -105,7 +105,7 @@ class MonteCarloSpec(study.ConfiguredSpec):
         """One-line :class:`ConfigError` naming the first bad option."""
         study.check_int(self.n, "n", minimum=1)
         study.check_int(self.chunk, "chunk", minimum=1)
-        study.check_int(self.seed, "seed", minimum=0)
+        study.check_int(self.seed, "seed", minimum=0, maximum=study.SEED_MAX)
         study.check_choice(self.region, "region", REGIONS, "region")
         study.check_choice(self.force, "force", FAMILIES, "force family")
         study.check_number(self.e0, "e0", at_least=0)

@@ -16,7 +16,8 @@ from ._fastmath import SINCOS_LIMIT
 from ._machine import format_bytes, memory_bytes
 from .closed_loop import Outputs
 from .config_keys import (ABOVE_ONE, CHOICE, DERIVED, INTEGER, LIST, MODEL_ERROR, NONNEGATIVE,
-                          PER_JOINT, POSITIVE, UNIT_INTERVAL, ConfigError, Key, Section)
+                          PER_JOINT, POSITIVE, SEED_MAX, UNIT_INTERVAL, ConfigError, Key,
+                          Section)
 from .controllers import controller_sections, names
 from .forces import FAMILIES
 
@@ -173,7 +174,7 @@ REFERENCE = Section("reference", (
 DISTURBANCE = Section("disturbance", (
     Key("kind", "paper", CHOICE, choices=FAMILIES),
     Key("amplitude", 0.5, rule=NONNEGATIVE, unit="N"),
-    Key("seed", 0, INTEGER, minimum=0),
+    Key("seed", 0, INTEGER, minimum=0, maximum=SEED_MAX),
     Key("components", 8, INTEGER, minimum=1, help="of `multisine`"),
     Key("frequency_band", [0.1, 5.0], LIST, unit="Hz", help="of `multisine`"),
     Key("steps", 3, INTEGER, minimum=1, help="of `steps`"),

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ._output import first_difference, write_text_atomic
 from .config import ConfigError, resolve_config
+from .config_keys import SEED_MAX  # noqa: F401 - the specs' seed limit, with the configuration's
 
 
 @dataclasses.dataclass(frozen=True)

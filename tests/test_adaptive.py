@@ -289,6 +289,21 @@ def test_a_trajectory_whose_steps_collapse_is_halted_and_flagged():
     assert np.isfinite(np.asarray(g.trajectory.outputs.q)).all()
 
 
+@pytest.mark.slow
+def test_a_transient_crawl_is_not_halted():
+    """The comparison law [15] on the paper's scenario crawls where e' passes zero slowly (its
+    sig(e')^(2 - p/q) has an unbounded rate there): its first crawl, at t = 3.409 s, takes
+    ~20,000 attempts at down to ~2e-8 s each over a window of 10,000, and then the steps grow
+    again. The pace check lets it through (halted there, the paper's 40 s run lost [15]'s
+    steady state); the collapse of the test above is still halted."""
+    setup = build_setup(resolve_config(overrides=DOPRI5 + [
+        "controller.kind=ntsmc", "simulation.t_final=3.45", "simulation.stiff_fallback='none'"]))
+    r = jax.jit(simulator(setup))(setup.system, setup.scenario)
+    attempts = int(r.steps.accepted + r.steps.rejected)
+    assert not bool(r.steps.stalled) and not bool(r.steps.inaccurate), attempts
+    assert attempts > 50_000     # the crawl was there: more than the halted run's attempts
+
+
 def test_each_command_gets_the_integration_its_measurements_chose():
     """simulate, reproduce and montecarlo: error control at rtol 1e-10 (float32 1e-5);
     fixed-time and tune: the fixed grid, unless the configuration names the method."""

@@ -85,6 +85,11 @@ BAD = [
     (["--set", "simulation.precision=float32", "--set", "simulation.rtol=1e-10"],
      "simulation.rtol"),
     (["--set", "simulation.max_steps=0"], "simulation.max_steps"),
+    # integers beyond what a jitted program's argument holds (it overflowed there)
+    (["--set", "simulation.max_steps=100000000000000000000000"], "simulation.max_steps"),
+    (["--set", "disturbance.seed=100000000000000000000"], "disturbance.seed"),
+    # a graded start of ~8e10 steps (it hung building the grid)
+    (["--set", "simulation.growth=1.0000000001"], "simulation.growth"),
     # sines of time beyond the vectorised sine's exact range (NaN there): every trajectory
     # would diverge
     (["--set", "reference.frequency=[3e7, 0.5]"], "reference.frequency"),
@@ -125,6 +130,26 @@ def test_bad_files(capsys, tmp_path):
     section.write_text("[solver]\norder = 4\n")
     assert_bad(capsys, ["simulate", "--config", str(section), "--out", str(out)], "solver", out)
     assert_bad(capsys, ["bounds", "--config", str(missing)], "missing.toml", out)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe\x00\x01binary\n")
+    assert_bad(capsys, ["simulate", "--config", str(binary), "--out", str(out)],
+               "binary.toml", out)
+
+
+def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_path):
+    """Checked before the run (it used to fail after it): a file, a path under a file, an
+    empty path; a seed beyond 64 bits is refused as well."""
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    for cmd in (["simulate", "--no-plots"], ["fixed-time"], ["montecarlo", "--n", "4"]):
+        for out, needle in ((afile, "--out"), (afile / "sub", "is a file"), ("", "--out")):
+            assert main([*cmd, "--out", str(out)]) == 2, (cmd, out)
+            err = capsys.readouterr().err.strip()
+            assert len(err.splitlines()) == 1 and needle in err, err
+    assert afile.read_text() == "keep me" and sorted(tmp_path.iterdir()) == [afile]
+    out = tmp_path / "never"
+    assert_bad(capsys, ["montecarlo", "--n", "4", "--seed", str(2**64), "--out", str(out)],
+               "--seed", out)
 
 
 def test_failed_run_leaves_an_existing_output_untouched(capsys, simulated):

@@ -133,13 +133,13 @@ def test_paper_numbers_and_ratios(results, recomputed):
     assert cited <= set(results["discussions"])
 
 
-def test_report_lists_every_spec8_choice_with_measured_effects(out, results, recomputed):
+def test_report_lists_every_model_choice_with_measured_effects(out, results, recomputed):
     report = (out / "report.md").read_text()
-    items = [it["item"] for it in results["spec8"]]
+    items = [it["item"] for it in results["model_choices"]]
     assert [i.split()[0] for i in items] == [f"8.{k}" for k in range(1, 12)]
-    for it in results["spec8"]:
+    for it in results["model_choices"]:
         assert f"| {it['item']} | {it['choice']} |" in report
-    effects = {it["item"].split()[0]: it["effect"] for it in results["spec8"]}
+    effects = {it["item"].split()[0]: it["effect"] for it in results["model_choices"]}
     # force amplitude, RBF centres and e'' source: the measured e_ss of the ablation runs
     for item, run in (("8.4", "force_0"), ("8.4", "force_1"), ("8.5", "centres_narrow"),
                       ("8.5", "centres_wide"), ("8.8", "commanded_acc")):

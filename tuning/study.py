@@ -109,7 +109,7 @@ class TuneSpec(study.ConfiguredSpec):
         """Raise ConfigError (one line naming the option) for the first invalid field."""
         for name in ("steps", "batch", "val_every", "patience", "held_out"):
             study.check_int(getattr(self, name), name, minimum=1)
-        study.check_int(self.seed, "seed", minimum=0)
+        study.check_int(self.seed, "seed", minimum=0, maximum=study.SEED_MAX)
         if self.budget is not None:
             study.check_number(self.budget, "budget", above=0)
         study.check_choice(self.bound, "bound", ("paper", "exact"), "bound")

@@ -15,7 +15,9 @@ import dataclasses
 import importlib
 import json
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 EXIT_BAD_INPUT = 2
 
@@ -27,6 +29,27 @@ UNCACHED = ("config", "bench", "throughput")
 
 class UsageError(Exception):
     """Bad command-line usage (one line)."""
+
+
+def check_out(out) -> None:
+    """``--out`` before any work: a folder (or a path to one) that can be written, so that a
+    run is not lost at its end to a path that was wrong from the start."""
+    if out is None:
+        return
+    if str(out) == "":
+        raise UsageError("--out: must not be empty")
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    nearest = path
+    while not nearest.exists():
+        nearest = nearest.parent
+    if not nearest.is_dir():
+        raise UsageError(f"--out {out}: {nearest} is a file, not a directory")
+    try:
+        tempfile.TemporaryFile(dir=nearest).close()
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot write in {nearest} ({exc.strerror})") from None
 
 
 class Parser(argparse.ArgumentParser):
@@ -207,8 +230,10 @@ def cmd_simulate(args) -> int:
             traj[f.name] = np.asarray(getattr(outputs, f.name))
     m = result.metrics
     metrics = {name: np.asarray(getattr(m, name)).tolist() for name in METRIC_NAMES}
+    # the steps taken: the grid's, or under error control the accepted ones
+    taken = grid.n_steps if result.steps is None else int(result.steps.accepted)
     summary = {"controller": cfg["controller"]["kind"], "t_final": grid.t_final,
-               "steps": grid.n_steps, "precision": cfg["simulation"]["precision"],
+               "steps": taken, "precision": cfg["simulation"]["precision"],
                "wall_time_s": wall, "diverged": bool(m.diverged), "metrics": metrics,
                "metric_definitions": setup.metric_config.__dict__,
                "bounds": bounds_report(build_gains(cfg, jnp.float64), cfg["bounds"]["theta"])}
@@ -227,6 +252,14 @@ def cmd_simulate(args) -> int:
         if remedy:
             summary["integration"]["remedy"] = remedy
             print(f"  flagged inaccurate: {remedy}", file=sys.stderr)
+        elif bool(s.inaccurate):
+            # nothing left to try (the stiff pair stalled as well, or the budget or the step
+            # floor): the flag must not be silent, the metrics cover the run up to its halt
+            why = (f"{method} stalled as well" if bool(s.stiff_rerun) else
+                   "stalled" if bool(s.stalled) else
+                   "max_steps used up, or a step forced at the floor above the tolerance")
+            print(f"  flagged inaccurate ({why}): the metrics cover the run up to where it "
+                  f"stopped, the samples after it are NaN (docs/model.md §6)", file=sys.stderr)
 
     with staged_output(args.out) as stage:
         np.savez(stage / "trajectory.npz", **traj)
@@ -250,6 +283,7 @@ def main(argv=None) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
+        check_out(getattr(args, "out", None))
         if args.command in UNCACHED:
             return args.func(args)
         from . import compile_cache

@@ -30,5 +30,7 @@ def run(args) -> int:
         for k, v in report["ratios"].items():
             if isinstance(v, list):
                 v = " - ".join(f"{x:.3g}" for x in v)
-            print(f"{k}: {v if isinstance(v, str) else f'{v:.3g}'}")
+            if not isinstance(v, (str, int)):   # a batch size stays an integer
+                v = f"{v:.3g}"
+            print(f"{k}: {v}")
     return 0
