@@ -49,10 +49,12 @@ less than 5e-9 s per attempt over its last 10,000 attempts, or less than 5e-8 s 
 over its last 50,000, and at that pace cannot reach ``t_final`` within its remaining attempts
 or within 100,000 more (whichever is fewer, so that the check does not depend on the
 horizon), is flagged ``stalled`` instead of being carried to ``max_steps`` (which, in a
-batch, holds every trajectory of the batch). Measured where this happens: the torque-limited loop, where one joint's torque is clipped and the
-other's is not, becomes stiff (the clipped joint's velocity drives the other joint's torque
-through the reaching terms of (10); Hairer's |h lambda| estimate > 3.25 at h ~ 5e-10 s) for
-the explicit pair; RODAS, which is L-stable, gets through them (docs/model.md §6).
+batch, holds every trajectory of the batch). Measured where this happens: the torque-limited
+loop, where one joint's torque is clipped and the other's is not, becomes stiff (the clipped
+joint's velocity drives the other joint's torque through the reaching terms of (10); Hairer's
+|h lambda| estimate > 3.25 at h ~ 5e-10 s) for the explicit pair; RODAS, which is L-stable,
+gets through them (docs/model.md §6); and the comparison law [15] crawls for a while each time
+e' passes zero slowly (the constants below).
 
 A trajectory is flagged ``inaccurate`` when it stalled, used up ``max_steps`` before
 ``t_final``, or had to accept a step at the floor (``h_min``, or 4 units in the last place of
@@ -164,7 +166,7 @@ def error_norm(error, y0, y1, tol: Tolerances):
 #: two torque-limited accuracy cases crawl for ~40,000 attempts at ~2.3e-7 s each (with
 #: shorter dips below 1e-7) and then finish (116,000 and 136,000 attempts in all); the stalled
 #: cases run at 5e-10 to 2.3e-8 s per attempt (tests/accuracy_cases.py, measured). Why two
-#: paces: the comparison law [15] on the paper's 40 s crawls for a few thousand attempts each
+#: paces: the comparison law [15] on the paper's 40 s crawls for 20,000-40,000 attempts each
 #: time e' passes zero slowly, where its sig(e')^(2 - p/q) has an unbounded rate (every ~2.5 s;
 #: measured with the step-size rule of Tolerances, with the check off: 10,000-attempt windows
 #: down to 1.6e-8 s per attempt, 50,000-attempt windows no lower than 1.2e-7; 0.95 to 1.09
@@ -339,7 +341,8 @@ def adaptive_loop(t_final: float, save_every: float,
         no = jnp.asarray(False)
         return _Carry(zero_t, y_start, k_start, out0, jnp.asarray(tol.h_first, dtype),
                       jnp.ones((), dtype), metrics_init(out0), stats0, samples0,
-                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i, zero_t, zero_i), no, no, no)
+                      jnp.asarray(1, jnp.int32), zero_i, (zero_t, zero_i, zero_t, zero_i),
+                      no, no, no)
 
     def attempt(system: System, scenario: Scenario, carry: _Carry, decision=None):
         (t, y_c, k1_c, out_c, h_prop, norm_prev, acc, stats, samples, k_next, tries,

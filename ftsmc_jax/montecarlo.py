@@ -123,6 +123,10 @@ class MonteCarloSpec(study.ConfiguredSpec):
         study.check_number(self.wait, "wait", at_least=0)
         if self.workers is not None:
             study.check_int(self.workers, "workers", minimum=1)
+        if self.coordinator is not None:
+            host, _, port = self.coordinator.rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536:
+                study.fail("coordinator", f"must be HOST:PORT, got {self.coordinator!r}")
 
     def resolve(self) -> dict:
         """The study's configuration: the base with its horizon and torque limit."""

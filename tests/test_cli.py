@@ -138,7 +138,8 @@ def test_bad_files(capsys, tmp_path):
 
 def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_path):
     """Checked before the run (it used to fail after it): a file, a path under a file, an
-    empty path; a seed beyond 64 bits is refused as well."""
+    empty path; a seed beyond 64 bits and a malformed coordinator address are refused
+    before the folder is claimed as well."""
     afile = tmp_path / "afile"
     afile.write_text("keep me")
     for cmd in (["simulate", "--no-plots"], ["fixed-time"], ["montecarlo", "--n", "4"]):
@@ -150,6 +151,9 @@ def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_pa
     out = tmp_path / "never"
     assert_bad(capsys, ["montecarlo", "--n", "4", "--seed", str(2**64), "--out", str(out)],
                "--seed", out)
+    # checked before the folder is claimed (jax.distributed raised an IndexError after it)
+    assert_bad(capsys, ["montecarlo", "--n", "4", "--coordinator", "garbage", "--out",
+                        str(out)], "--coordinator", out)
 
 
 def test_failed_run_leaves_an_existing_output_untouched(capsys, simulated):
