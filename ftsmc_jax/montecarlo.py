@@ -54,7 +54,7 @@ from .metrics import METRIC_NAMES
 from .lane_queue import per_lane, queue_runner, rerun_where
 from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
-from .schema import montecarlo_rtol
+from .schema import montecarlo_rtol, trajectory_bytes
 from .stats import describe, wilson_interval
 from .xla_options import jit
 
@@ -174,6 +174,7 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
     spec.check()
     cfg = spec.resolve()
     check_fits(spec.n, len(cfg["arm"]["masses"]), out_dir)
+    check_kept_fit(min(spec.keep, spec.n), cfg)
     study.prepare_output(out_dir, spec.manifest(cfg), resume=spec.resume,
                          manifest_path=Path(out_dir) / "chunks" / MANIFEST,
                          what="Monte Carlo run", shared=spec.num_processes > 1)
@@ -232,8 +233,8 @@ def csv_columns(n_joints: int, adaptive: bool = False) -> list[str]:
     return cols
 
 
-def check_fits(n: int, n_joints: int, out_dir) -> None:
-    """Refuse (one-line :class:`ConfigError` naming ``--n``) a study whose scenario table
+def check_fits(n: int, n_joints: int, out_dir, option: str = "--n") -> None:
+    """Refuse (one-line :class:`ConfigError` naming ``option``) a study whose scenario table
     cannot fit this machine: the merge holds every chunk's arrays and the text of
     ``scenarios.csv`` (twice: its lines and the joined file) in memory, and the disk keeps
     the chunk files and the table."""
@@ -248,10 +249,24 @@ def check_fits(n: int, n_joints: int, out_dir) -> None:
     disk = shutil.disk_usage(parent).free
     if memory_needed > memory or disk_needed > disk:
         raise ConfigError(
-            f"--n {n}: the scenario table ({format_bytes(text)} of scenarios.csv, "
+            f"{option} {n}: the scenario table ({format_bytes(text)} of scenarios.csv, "
             f"{format_bytes(arrays)} of arrays) cannot fit this machine: the merge needs about "
             f"{format_bytes(memory_needed)} of memory ({format_bytes(memory)} here) and "
             f"{format_bytes(disk_needed)} of disk ({format_bytes(disk)} free at {parent})")
+
+
+def check_kept_fit(keep: int, cfg: dict) -> None:
+    """Refuse (one-line :class:`ConfigError` naming ``--keep``) kept trajectories that cannot
+    fit in memory together: the merge simulates and holds them at once, after every chunk is
+    computed (measured: 20,000 of them killed the process there, the study's outputs
+    half-written)."""
+    _, one = trajectory_bytes(cfg)
+    if keep * one > memory_bytes():
+        raise ConfigError(
+            f"--keep {keep}: the kept trajectories need about {format_bytes(keep * one)} of "
+            f"memory ({format_bytes(one)} each), more than this machine's "
+            f"{format_bytes(memory_bytes())}; keep fewer or sample them less often "
+            "(simulation.save_every)")
 
 
 # ----------------------------------------------------------------------------- the engine

@@ -117,12 +117,19 @@ def _check_sine_range(cfg):
 SAMPLED_SIGNALS, SAMPLE_COPIES = len(dataclasses.fields(Outputs)), 3
 
 
-def _check_sample_size(cfg):
-    """A saved trajectory must fit in memory: refuse it before any work starts."""
+def trajectory_bytes(cfg) -> tuple[int, int]:
+    """The sample count of one saved trajectory of ``cfg`` and the memory it takes while it is
+    computed and written."""
     sim = cfg["simulation"]
     samples = math.floor(sim["t_final"] / sim["save_every"]) + 1
     width = 8 if sim["precision"] == "float64" else 4
-    size = samples * SAMPLED_SIGNALS * len(cfg["arm"]["masses"]) * width * SAMPLE_COPIES
+    return samples, samples * SAMPLED_SIGNALS * len(cfg["arm"]["masses"]) * width * SAMPLE_COPIES
+
+
+def _check_sample_size(cfg):
+    """A saved trajectory must fit in memory: refuse it before any work starts."""
+    sim = cfg["simulation"]
+    samples, size = trajectory_bytes(cfg)
     if size > memory_bytes():
         raise ConfigError(
             f"simulation.t_final: {sim['t_final']:g} s sampled every {sim['save_every']:g} s "

@@ -138,8 +138,9 @@ def test_bad_files(capsys, tmp_path):
 
 def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_path):
     """Checked before the run (it used to fail after it): a file, a path under a file, an
-    empty path; a seed beyond 64 bits and a malformed coordinator address are refused
-    before the folder is claimed as well."""
+    empty path. Refused before the folder is claimed as well: a seed beyond 64 bits, kept
+    trajectories or verification studies that cannot fit in memory, a malformed coordinator
+    address."""
     afile = tmp_path / "afile"
     afile.write_text("keep me")
     for cmd in (["simulate", "--no-plots"], ["fixed-time"], ["montecarlo", "--n", "4"]):
@@ -151,6 +152,13 @@ def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_pa
     out = tmp_path / "never"
     assert_bad(capsys, ["montecarlo", "--n", "4", "--seed", str(2**64), "--out", str(out)],
                "--seed", out)
+    # kept trajectories that cannot fit in memory at once (the merge was killed after every
+    # chunk was computed): ~430 MB each, 20,000 of them (8.6 TB)
+    assert_bad(capsys, ["montecarlo", "--n", "20000", "--keep", "20000", "--t-final", "10",
+                        "--set", "simulation.dt=1e-5", "--set", "simulation.save_every=1e-5",
+                        "--out", str(out)], "--keep", out)
+    # the tuner's verification studies, refused before the tuning (it was after it)
+    assert_bad(capsys, ["tune", "--verify", str(10**12), "--out", str(out)], "--verify", out)
     # checked before the folder is claimed (jax.distributed raised an IndexError after it)
     assert_bad(capsys, ["montecarlo", "--n", "4", "--coordinator", "garbage", "--out",
                         str(out)], "--coordinator", out)

@@ -36,6 +36,7 @@ from ftsmc_jax.bounds import paper_total_bound
 from ftsmc_jax.builders import build_gains, build_setup
 from ftsmc_jax.config import ConfigError, to_toml
 from ftsmc_jax.forces import FAMILIES
+from ftsmc_jax.montecarlo import check_fits
 from ftsmc_jax.scenarios import ScenarioDistribution
 
 from . import blackbox
@@ -242,6 +243,8 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     if not controllers.lookup(kind).has_fixed_time_gains:
         raise ConfigError(f"controller.kind: the tuner tunes the FTSMC gains; {kind} has none")
     out = Path(out_dir)
+    # the verification studies come last: their size is refused before any tuning
+    check_fits(spec.verify, len(cfg["arm"]["masses"]), out, option="--verify")
     study.prepare_output(out, manifest(spec, cfg), resume=spec.resume,
                          manifest_path=out / MANIFEST, what="tuning run")
     study.enable_precision()
