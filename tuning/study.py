@@ -395,6 +395,11 @@ def held_out_curve(tuner, result: SearchResult, held_out: int, initial: float) -
         for p in points]
 
 
+#: the methods as report.md names them
+METHOD_NAMES = {"gradient": "gradient (Adam)", "cma_es": "CMA-ES (`cma`)",
+                "random_search": "random search"}
+
+
 def report_markdown(spec: TuneSpec, report: dict) -> str:
     """``report.md``: the methods side by side, then the Monte Carlo verification."""
     test, methods = report["held_out_cost"], report["methods"]
@@ -402,13 +407,17 @@ def report_markdown(spec: TuneSpec, report: dict) -> str:
              f"Held-out cost ({spec.held_out} x {spec.batch} scenarios, {spec.t_final:g} s, "
              f"torque limit {spec.torque_limit:g} N m; the plant as configured) of each "
              "method's answer"
-             + (f", each baseline run for {spec.baseline_seconds:g} s:" if spec.baseline_seconds
-                else ", every method run for the gradient method's wall time:"), "",
+             + (":" if len(methods) == 1 else
+                f", each baseline given {spec.baseline_seconds:g} s" if spec.baseline_seconds
+                else ", each baseline given the gradient method's wall time")
+             + ("" if len(methods) == 1 else
+                " (a baseline finishes the evaluation it is on, so its time below can be "
+                "longer):"), "",
              "| method | held-out cost | vs initial | evaluations | wall time (s) | "
              "trajectory-seconds |", "|---|---|---|---|---|---|",
              f"| initial gains | {test['initial']:.4g} | 1.00x | - | - | - |"]
     for name, m in methods.items():
-        lines.append(f"| {name.replace('_', ' ')} | {m['held_out_cost']:.4g} | "
+        lines.append(f"| {METHOD_NAMES.get(name, name)} | {m['held_out_cost']:.4g} | "
                      f"{test['initial'] / m['held_out_cost']:.2f}x | {m['evaluations']} | "
                      f"{m['wall_time_s']:.0f} | {m['trajectory_seconds']:.3g} |")
     drawn = report["scenarios_per_evaluation"]
@@ -416,7 +425,9 @@ def report_markdown(spec: TuneSpec, report: dict) -> str:
                    " and differentiates through it)." if drawn == spec.batch else
                    f"An evaluation is one draw of {drawn} scenarios (tail screening: a gradient"
                    f" step ranks them by a forward pass and differentiates through the "
-                   f"{spec.batch} worst).") + " Figure: cost_vs_time.png.", ""]
+                   f"{spec.batch} worst).") + " Figures: cost_vs_time.png (held-out cost "
+              "against wall time and trajectory-seconds), loss.png, gains.png, tracking.png.",
+              ""]
     if report["verification"]:
         v = report["verification"]
         lines += [f"## Monte Carlo verification ({v['initial']['n']} held-out scenarios)", "",
