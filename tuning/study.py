@@ -403,16 +403,16 @@ METHOD_NAMES = {"gradient": "gradient (Adam)", "cma_es": "CMA-ES (`cma`)",
 def report_markdown(spec: TuneSpec, report: dict) -> str:
     """``report.md``: the methods side by side, then the Monte Carlo verification."""
     test, methods = report["held_out_cost"], report["methods"]
+    given = ":"   # the gradient method alone
+    if len(methods) > 1:
+        budget = (f"{spec.baseline_seconds:g} s" if spec.baseline_seconds
+                  else "the gradient method's wall time")
+        given = (f", each baseline given {budget} (a baseline finishes the evaluation it is "
+                 "on, so its time below can be longer):")
     lines = [f"# Tuning report (risk: {report['risk']})", "",
              f"Held-out cost ({spec.held_out} x {spec.batch} scenarios, {spec.t_final:g} s, "
              f"torque limit {spec.torque_limit:g} N m; the plant as configured) of each "
-             "method's answer"
-             + (":" if len(methods) == 1 else
-                f", each baseline given {spec.baseline_seconds:g} s" if spec.baseline_seconds
-                else ", each baseline given the gradient method's wall time")
-             + ("" if len(methods) == 1 else
-                " (a baseline finishes the evaluation it is on, so its time below can be "
-                "longer):"), "",
+             f"method's answer{given}", "",
              "| method | held-out cost | vs initial | evaluations | wall time (s) | "
              "trajectory-seconds |", "|---|---|---|---|---|---|",
              f"| initial gains | {test['initial']:.4g} | 1.00x | - | - | - |"]
