@@ -59,17 +59,24 @@ class BenchSpec(study.Spec):
         return self.precision or PRECISIONS
 
 
+def _setup_config(precision, uniform_steps):
+    """The bench's configuration: the default loop over ``uniform_steps`` steps of dt."""
+    from ftsmc_jax import resolve_config
+
+    dt = resolve_config()["simulation"]["dt"]
+    return resolve_config(values={"simulation.precision": precision,
+                                  "simulation.t_final": uniform_steps * dt,
+                                  "simulation.save_every": dt})
+
+
 def _setup(precision, uniform_steps, batch, seed=0):
     import jax.numpy as jnp
     import numpy as np
 
-    from ftsmc_jax import build_setup, resolve_config, stack_scenarios
+    from ftsmc_jax import build_setup, stack_scenarios
     from ftsmc_jax.builders import build_scenario
 
-    dt = resolve_config()["simulation"]["dt"]
-    cfg = resolve_config(values={"simulation.precision": precision,
-                                 "simulation.t_final": uniform_steps * dt,
-                                 "simulation.save_every": dt})
+    cfg = _setup_config(precision, uniform_steps)
     setup = build_setup(cfg)
     rng = np.random.default_rng(seed)
     q0 = rng.uniform(-0.5, 0.5, (batch, 2))
@@ -294,6 +301,27 @@ def memory(steps, batch):
     return out
 
 
+def check_fits(spec: BenchSpec) -> None:
+    """Refuse (one-line ConfigError naming ``--batch``) a batch whose loop states cannot fit
+    in memory at once: forward on the fixed grid, and the gradient's (one state per step) at
+    the gradient's batch (naming ``--steps``, which its stored states grow with); and a
+    horizon the configuration refuses."""
+    from ftsmc_jax.builders import check_batch_fits
+    from ftsmc_jax.config import ConfigError
+
+    for precision in spec.precisions:
+        try:
+            cfg = _setup_config(precision, spec.uniform_steps)
+        except ConfigError as exc:      # the horizon it makes, named by the bench's option
+            size = str(exc).split(": ", 1)[-1].split(";")[0]    # without the key's advice
+            raise ConfigError(f"--steps: {spec.uniform_steps} steps of the default dt cannot "
+                              f"be held ({size})") from None
+        check_batch_fits(cfg, max(spec.batches), "--batch", method="rk4")
+        # the gradient's batch is at most 64: its stored states grow with the steps
+        check_batch_fits(cfg, min(64, max(spec.batches)), "--steps", method="rk4",
+                         gradient=True)
+
+
 def run_bench(spec: BenchSpec, log=print) -> dict:
     """Every measurement of ``spec``; returns the report (what ``ftsmc bench --json``
     prints). Bad options raise a one-line :class:`ConfigError` before any work."""
@@ -303,6 +331,7 @@ def run_bench(spec: BenchSpec, log=print) -> dict:
 
     batches, steps, repeats = spec.batches, spec.uniform_steps, spec.repeats
     precisions, grad_batch = spec.precisions, min(64, max(spec.batches))
+    check_fits(spec)
     results = []
     for precision in precisions:
         for b in batches:

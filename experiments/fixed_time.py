@@ -80,7 +80,8 @@ FIXED_TIME_BASE = {"simulation": {"method": "rk4"}}
 class FixedTimeResult:
     """What the study wrote (``fixed_time.json`` and ``fixed_time.png`` in ``out_dir``) and
     its key numbers per ``controller/plant``: the largest settling time and whether it is
-    within the paper's T3; ``data`` is the ``fixed_time.json`` object."""
+    within the paper's T3 (None: undetermined, a run not settled by a horizon shorter than
+    T3); ``data`` is the ``fixed_time.json`` object."""
 
     out_dir: Path
     sup_settling_time: dict
@@ -192,14 +193,19 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
 
 
 def _sentence(r, b) -> str:
-    """One line per controller and plant: the supremum against the bounds."""
+    """One line per controller and plant: the supremum against the bounds. A run that did not
+    settle counts at the horizon, so the supremum is then only a lower bound, and says so."""
+    # "at least": the supremum and its ratios, where a run was cut off by the horizon
+    bound = "at least " if r["sup_settling_time_is_lower_bound"] else ""
     text = (f"{r['controller']} on the {r['plant']} plant: the largest settling time is "
-            f"{r['sup_settling_time']:.4f} s, {r['sup_settling_over_paper_T3']:.3f} x the "
-            f"paper's T3 = {b['paper_T3']:.3f} s ("
-            + ("within" if r["within_paper_T3"] else "NOT within")
-            + f" it), {r['sup_settling_over_paper_T0']:.3f} x T0, and per joint "
+            f"{bound}{r['sup_settling_time']:.4f} s, {bound}"
+            f"{r['sup_settling_over_paper_T3']:.3f} x the paper's T3 = {b['paper_T3']:.3f} s ("
+            + {True: "within it", False: "NOT within it",
+               None: "undetermined: a run did not settle within a shorter horizon"}[
+                   r["within_paper_T3"]]
+            + f"), {bound}{r['sup_settling_over_paper_T0']:.3f} x T0, and per joint "
             + ", ".join(f"{x:.3f}" for x in r["sup_settling_over_exact_T1_plus_T2"])
-            + " x the exact T1* + T2*")
+            + f" x the exact T1* + T2*{' (lower bounds)' if bound else ''}")
     if r["not_settled"]:
         text += (f"; {r['not_settled']} run{'s' * (r['not_settled'] != 1)} did not settle "
                  "within the horizon")
@@ -222,6 +228,8 @@ def _summarise(kind, plant, reach, settle, diverged, magnitudes, t1, t2, b, t_fi
     sup_reach = _nanmax(finite_reach[ok], axis=0) if ok.any() else np.full(t1.shape, np.nan)
     sup_settle_joint = np.max(settle[ok], axis=0) if ok.any() else np.full(t1.shape, np.nan)
     sup_settle = float(np.max(worst_settle[ok])) if ok.any() else float("nan")
+    # a run still outside the band at the horizon counts at the horizon: a censored time
+    cut_off = bool((ok & ~settled).any())
     out = {
         "controller": kind, "plant": plant,
         "reaching_time": reach.tolist(), "settling_time": settle.tolist(),
@@ -234,7 +242,10 @@ def _summarise(kind, plant, reach, settle, diverged, magnitudes, t1, t2, b, t_fi
         "sup_settling_time": sup_settle,
         "sup_settling_over_paper_T0": sup_settle / b["paper_T0"],
         "sup_settling_over_paper_T3": sup_settle / b["paper_T3"],
-        "within_paper_T3": bool(sup_settle <= b["paper_T3"]) and not (ok & ~settled).any(),
+        "sup_settling_time_is_lower_bound": cut_off,
+        # None (undetermined) where a run was cut off by a horizon shorter than T3
+        "within_paper_T3": (None if cut_off and sup_settle <= b["paper_T3"]
+                            else bool(sup_settle <= b["paper_T3"]) and not cut_off),
     }
     if predicted is not None and plant == "ideal":
         err = np.abs(finite_reach - predicted)
@@ -268,8 +279,14 @@ def figure(result, path):
             if r["plant"] != plant:
                 continue
             c = colours[r["controller"]]
-            ax.plot(m, np.max(r["settling_time"], axis=1), "o-", color=c, ms=3.5, lw=1.0,
+            worst = np.max(r["settling_time"], axis=1)
+            ax.plot(m, worst, "o-", color=c, ms=3.5, lw=1.0,
                     label=f"{r['controller']}: settling (worst joint)")
+            # a run still outside the band at the horizon: its settling time is at least that
+            cut = worst >= result["t_final"] * (1 - 1e-9)
+            if cut.any():
+                ax.plot(m[cut], worst[cut], "^", color=c, ms=7, mec="k", mew=0.6,
+                        label=f"{r['controller']}: not settled by the horizon (lower bound)")
             reach = np.asarray(r["reaching_time"], float)
             reach[~np.isfinite(reach)] = np.nan
             ax.plot(m, _nanmax(reach, axis=1), "s", mfc="none", color=c, ms=4,
@@ -304,9 +321,11 @@ def run_fixed_time(spec: FixedTimeSpec, out_dir,
     quiet)."""
     from ftsmc_jax._output import staged_output, write_json
 
+    from ftsmc_jax.builders import check_batch_fits
+
     spec.check()
-    for kind in spec.controllers:   # bad keys fail here, before any work
-        spec.resolve(kind)
+    for kind in spec.controllers:   # bad keys and sizes fail here, before any work
+        check_batch_fits(spec.resolve(kind), 2 * spec.n, "--n")   # both plants' runs at once
     study.enable_precision()
     log = log or (lambda line: None)
     log(f"ftsmc fixed-time: {spec.n} initial errors from {spec.e0_min:g} to "
@@ -317,7 +336,8 @@ def run_fixed_time(spec: FixedTimeSpec, out_dir,
         write_json(stage / "fixed_time.json", result)
         figure(result, stage / "fixed_time.png")
     for key, r in result["runs"].items():
-        log(f"  {key:18s} sup settling {r['sup_settling_time']:.4f} s "
+        at_least = ">= " if r["sup_settling_time_is_lower_bound"] else ""
+        log(f"  {key:18s} sup settling {at_least}{r['sup_settling_time']:.4f} s "
             f"({r['sup_settling_over_paper_T3']:.2f} x T3), sup reaching / T1* "
             + ", ".join(f"{x:.3f}" for x in r["sup_reaching_over_exact_T1"]))
     return FixedTimeResult(

@@ -88,44 +88,64 @@ def evaluate_claims(s: dict) -> list[dict]:
         claims.append({"id": cid, "statement": statement,
                        "holds": None if holds is None else bool(holds), "detail": detail})
 
-    def smaller(p, c):
+    # a band-exit time at the horizon is censored: the run was still outside its band at the
+    # end, so its time is only a lower bound ("horizon" absent: nothing is taken as censored)
+    horizon = s.get("horizon", math.inf)
+
+    def cut(v) -> bool:
+        return v >= horizon * (1 - 1e-9)
+
+    def all_of(verdicts):
+        """Every verdict holds: False if one fails, else None if one is undetermined."""
+        verdicts = list(verdicts)
+        return False if False in verdicts else None if None in verdicts else True
+
+    def smaller(p, c, timed=False):
         """Whether ``p < c`` on every link; None (undetermined) where a number is missing
-        (NaN: a run flagged and halted before its steady-state window)."""
+        (NaN: a run flagged and halted before its steady-state window) or, for a band-exit
+        time (``timed``), where both are cut off by the horizon."""
         if any(v is None or math.isnan(v) for v in (*p, *c)):
             return None
-        return all(p[i] < c[i] for i in range(n))
+        return all_of(None if timed and cut(p[i]) and cut(c[i]) else p[i] < c[i]
+                      for i in range(n))
+
+    def at_most(v, limit):
+        """``v <= limit``; None where ``v`` is cut off by a horizon no later than ``limit``."""
+        return None if cut(v) and horizon <= limit else v <= limit
 
     for key, word in (("settling_time", "settles faster"), ("rise_time", "rises faster"),
                       ("steady_state_error", "has a smaller steady-state error")):
         p, c = m["proposed"][key], m["ntsmc"][key]
         add(f"proposed_vs_ntsmc_{key}",
             f"The proposed controller {word} than the comparison [15] on every link.",
-            smaller(p, c), "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}"
-                                     for i in range(n)))
+            smaller(p, c, key == "settling_time"),
+            "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}" for i in range(n)))
         p, c = m["proposed_limited"][key], m["ntsmc_limited"][key]
         add(f"limited_proposed_vs_ntsmc_{key}",
             f"With |tau| <= 50 N m, the proposed controller still {word} than [15] on every "
-            "link.", smaller(p, c),
+            "link.", smaller(p, c, key == "settling_time"),
             "; ".join(f"link {i + 1}: {_g(p[i], 4)} vs {_g(c[i], 4)}" for i in range(n)))
 
     conv = max(m["proposed"]["convergence_time"])
     add("near_zero_within_0.15", "The tracking error converges to near zero (|e| < 1e-3 rad "
-        "for good) within about 0.15 s.", conv <= PAPER["near_zero_within"],
+        "for good) within about 0.15 s.", at_most(conv, PAPER["near_zero_within"]),
         f"last exit from the 1e-3 rad band: {_g(conv, 4)} s")
     T3, T0 = s["bounds"]["network"]["T3"], s["bounds"]["total"]["paper"]
     starts = ("proposed", "start_0.1_0.1", "start_0.1_0")
     convs = {r: max(m[r]["convergence_time"]) for r in starts}
     add("within_T3", "From all three initial states the convergence time is within the "
-        f"bound T3 = {T3:.3f} s.", all(v <= T3 for v in convs.values()),
+        f"bound T3 = {T3:.3f} s.", all_of(at_most(v, T3) for v in convs.values()),
         ", ".join(f"{r}: {_g(v, 4)} s" for r, v in convs.items()) + f" (T0 = {T0:.3f} s)")
     other = [convs["start_0.1_0.1"], convs["start_0.1_0"]]
+    target = PAPER["other_starts_convergence"]
     add("other_starts_0.6", "From q(0) = [0.1, 0.1] and [0.1, 0] the error converges in about "
-        "0.6 s.", all(abs(v - PAPER["other_starts_convergence"]) <= 0.2 for v in other),
+        "0.6 s.", all_of(v >= target - 0.2 and at_most(v, target + 0.2) for v in other),
         "convergence times " + ", ".join(f"{_g(v, 4)} s" for v in other)
         + " (counted as holding within +-0.2 s of 0.6 s)")
     spread = max(convs.values()) - min(convs.values())
     add("start_independent", "The convergence time does not depend on the initial state "
-        "(the three starts converge within 0.1 s of each other).", spread <= 0.1,
+        "(the three starts converge within 0.1 s of each other).",
+        None if any(cut(v) for v in convs.values()) and spread <= 0.1 else spread <= 0.1,
         f"spread over the three starts: {_g(spread, 3)} s")
 
     p, f = m["proposed"]["steady_state_error"], m["no_network"]["steady_state_error"]
@@ -238,6 +258,15 @@ def _t3(bounds, theta):
                                              bounds["reaching"]["paper"]))
 
 
+def _step_choice(step: dict) -> str:
+    """The reference step of Figs. 8-9 as configured (``reference.step_size``, ``step_time``)."""
+    sizes = [float(x) for x in step["size"]]
+    every = "both joints'" if len(sizes) == 2 else "every joint's"
+    size = (f"{sizes[0]:+g} rad in {every}" if len(set(sizes)) == 1 else
+            f"({', '.join(f'{x:+g}' for x in sizes)}) rad in the joints'")
+    return f"{size} reference at t = {float(step['time']):g} s"
+
+
 def model_choices(s: dict) -> list[dict]:
     """Every filled-in choice (docs/model.md §8): what we chose and its measured effect."""
     ab = s["ablation_errors"]
@@ -267,7 +296,7 @@ def model_choices(s: dict) -> list[dict]:
         {"item": "8.8 e'' source", "choice": "first-order filter of q', tf = 1 ms",
          "effect": f"commanded v instead: {eff('commanded_acc')}"},
         {"item": "8.9 what steps in Figs. 8-9",
-         "choice": "+0.05 rad in both joints' reference at t = 20 s",
+         "choice": _step_choice(s["reference_step"]),
          "effect": "Figs. 8-9; step-response figures in the claims table"},
         {"item": "8.10 gains of [15]",
          "choice": "beta = 1, p/q = 5/3, K = 50, boundary layer 0.002",

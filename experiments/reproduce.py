@@ -91,6 +91,8 @@ def summarise(results, cfg) -> dict:
         s["integration"] = {"runs": integration,
                             "inaccurate": sorted(n for n, st in integration.items()
                                                  if st["inaccurate"])}
+    s["reference_step"] = {"time": step_cfg["step_time"], "size": step_cfg["step_size"]}
+    s["horizon"] = cfg["simulation"]["t_final"]     # where a band-exit time is cut off
     s["table1"] = report.table1_rows(metrics)
     s["claims"] = report.evaluate_claims(s)
     s["discussions"] = report.discussions(s)
@@ -106,6 +108,11 @@ def run_reproduce(spec: ReproduceSpec, out_dir, log=_log) -> ReproduceResult:
     :class:`ConfigError` before any work. ``log`` gets progress lines (None: quiet)."""
     spec.check()
     base = spec.source.resolve()   # validates --config/--set up front
+    t_final, step_time = base["simulation"]["t_final"], base["reference"]["step_time"]
+    if not step_time < t_final:     # Figs. 8-9 need the response after the step
+        raise study.ConfigError(f"reference.step_time: must be below simulation.t_final "
+                                f"({t_final:g} s) for the step runs of Figs. 8-9, got "
+                                f"{step_time:g}")
     study.enable_precision()
     import numpy as np
 

@@ -41,10 +41,11 @@ def measure_throughput(spec: ThroughputSpec) -> dict:
     import numpy as np
 
     from ftsmc_jax import batch_simulator, build_setup, resolve_config, stack_scenarios
-    from ftsmc_jax.builders import build_scenario
+    from ftsmc_jax.builders import build_scenario, check_batch_fits
 
     cfg = resolve_config(values={"simulation.t_final": spec.t_final,
                                  "simulation.precision": spec.precision})
+    check_batch_fits(cfg, spec.batch, "--batch", method="rk4")     # the fixed grid's loop
     setup = build_setup(cfg)
     rng = np.random.default_rng(0)
     scenarios = []

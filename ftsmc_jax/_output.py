@@ -42,11 +42,26 @@ def write_npz_atomic(path, **arrays):
 
 def first_difference(old: dict, new: dict):
     """The first key of ``new`` whose value differs from ``old``'s (compared as sorted JSON),
-    or None: how a resumed run finds the option that changed."""
+    or None: how a resumed run finds the option that changed. Where both values are tables
+    the key goes down to the first entry that differs (``"config.controller.k1"``)."""
     for key, value in new.items():
-        if json.dumps(old.get(key), sort_keys=True) != json.dumps(value, sort_keys=True):
+        before = old.get(key)
+        if json.dumps(before, sort_keys=True) != json.dumps(value, sort_keys=True):
+            if isinstance(before, dict) and isinstance(value, dict):
+                inner = first_difference(before, value)
+                # a key only the old table has: the table is where they differ
+                return key if inner is None else f"{key}.{inner}"
             return key
     return None
+
+
+def value_at(table: dict, path: str):
+    """The value at a dotted ``path`` of :func:`first_difference` (None where absent)."""
+    for key in path.split("."):
+        if not isinstance(table, dict):
+            return None
+        table = table.get(key)
+    return table
 
 
 def write_json(path, obj):

@@ -4,10 +4,13 @@ the shared :class:`~ftsmc_jax.closed_loop.System`, one trajectory's
 from __future__ import annotations
 
 import dataclasses
+import math
+import warnings
 
 import jax
 import jax.numpy as jnp
 
+from ._machine import FORWARD_STATE_COPIES, check_lanes_fit, memory_bytes
 from .arm import Arm
 from .closed_loop import Scenario, System
 from .controllers import gains_from_config, lookup
@@ -110,3 +113,49 @@ def build_setup(cfg) -> Setup:
     return Setup(config=cfg, system=build_system(cfg, dtype), scenario=build_scenario(cfg, dtype),
                  grid=build_grid(cfg), metric_config=build_metric_config(cfg), dtype=dtype,
                  theta=cfg["bounds"]["theta"])
+
+
+def lane_state_bytes(cfg) -> tuple[int, int]:
+    """The bytes of one trajectory's loop state (q, q' and the controller's own state, e.g.
+    the network's weights) and, under the stiff pair, of its Jacobian and LU factors (two
+    square matrices of the state's size). From the shapes alone: nothing is allocated, so it
+    can size a network too large to build."""
+    from .closed_loop import initial_state
+
+    dtype = dtype_of(cfg)
+    with warnings.catch_warnings():
+        # before a study enables float64, JAX warns of every float64 array it would truncate;
+        # only the shapes count here (the width is the configuration's)
+        warnings.simplefilter("ignore", UserWarning)
+        shapes = jax.eval_shape(lambda: initial_state(build_system(cfg, dtype),
+                                                      build_scenario(cfg, dtype)))
+    leaves = jax.tree_util.tree_leaves(shapes)
+    values = sum(math.prod(x.shape) for x in leaves)
+    width = jnp.dtype(dtype).itemsize
+    sim = cfg["simulation"]
+    # the stiff pair runs as the method or as Dormand-Prince's fallback
+    stiff = sim["method"] == "rodas4" or (sim["method"] == "dopri5"
+                                          and sim["stiff_fallback"] == "rodas4")
+    return values * width, (2 * values * values * width if stiff else 0)
+
+
+def check_batch_fits(cfg, lanes: int, option: str, method: str | None = None,
+                     gradient: bool = False) -> None:
+    """Refuse (one-line ConfigError naming ``option``) ``lanes`` trajectories of ``cfg`` run
+    at once by ``method`` (default: the configured one) whose loop states cannot fit this
+    machine's memory (``_machine.check_lanes_fit``). For a ``gradient`` (reverse mode) each
+    trajectory keeps a state per step: per step of the fixed grid, or per attempt of the
+    ``max_steps`` that an error-controlled pair's differentiable loop scans over."""
+    state, jacobian = lane_state_bytes(cfg)
+    method = method or cfg["simulation"]["method"]
+    if (not gradient and method == "dopri5" and jacobian
+            and lanes * state * FORWARD_STATE_COPIES[method] <= memory_bytes()):
+        # only the stiff fallback's Jacobian does not fit: say how to go without it
+        option = f"{option} (or simulation.stiff_fallback = \"none\")"
+    stored = 0
+    if gradient:
+        stored = (build_grid(cfg).n_steps if method == "rk4"
+                  else cfg["simulation"]["max_steps"])
+    check_lanes_fit(lanes, state, method, option, stored_steps=stored,
+                    jacobian_bytes=jacobian if method != "rk4" else 0)
+

@@ -46,7 +46,7 @@ from ._machine import format_bytes, host_cores, memory_bytes
 from ._output import json_safe, write_npz_atomic, write_text_atomic
 from ._process_cache import ProcessCache
 from .bounds import bounds_report
-from .builders import build_gains, build_setup, compiled_structure
+from .builders import build_gains, build_setup, check_batch_fits, compiled_structure
 from .config import ConfigError
 from .closed_loop import Outputs
 from .forces import FAMILIES
@@ -55,7 +55,7 @@ from .lane_queue import per_lane, queue_runner, rerun_where
 from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .schema import montecarlo_rtol, trajectory_bytes
-from .stats import describe, wilson_interval
+from .stats import describe, describe_censored, wilson_interval
 from .xla_options import jit
 
 DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
@@ -175,6 +175,9 @@ def run_montecarlo(spec: MonteCarloSpec, out_dir, log=_stderr) -> MonteCarloResu
     cfg = spec.resolve()
     check_fits(spec.n, len(cfg["arm"]["masses"]), out_dir)
     check_kept_fit(min(spec.keep, spec.n), cfg)
+    # the lanes in flight: a queue's per chunk under error control, a whole slice on the grid
+    at_once = (lane_count(spec.n) if cfg["simulation"]["method"] == "rk4" else QUEUE_LANES)
+    check_batch_fits(cfg, at_once * (spec.workers or host_cores()), "rbf.nodes")
     study.prepare_output(out_dir, spec.manifest(cfg), resume=spec.resume,
                          manifest_path=Path(out_dir) / "chunks" / MANIFEST,
                          what="Monte Carlo run", shared=spec.num_processes > 1)
@@ -540,10 +543,14 @@ class StudyRunner:
         ok = ~diverged & ~inaccurate     # the distributions: trajectories to be trusted
         k = int(failed.sum())
         kd = int(diverged.sum())
-        metrics = {name: {f"joint_{j + 1}": describe(data[name][ok, j])
+        # the band-exit times stop at the horizon for a run still outside its band there
+        timed = {"settling_time", "convergence_time"}
+        metrics = {name: {f"joint_{j + 1}": describe_censored(data[name][ok, j], self.t_final)
+                          if name in timed else describe(data[name][ok, j])
                           for j in range(n_joints)} for name in METRIC_NAMES}
         bounds = bounds_report(build_gains(self.cfg, jnp.float64), self.cfg["bounds"]["theta"])
-        worst_settle = describe(np.max(data["settling_time"][ok], axis=1))
+        worst_settle = describe_censored(np.max(data["settling_time"][ok], axis=1),
+                                         self.t_final)
         return json_safe({
             "n": self.n, "seed": self.seed, "t_final": self.t_final,
             "controller": self.cfg["controller"]["kind"],
@@ -562,6 +569,7 @@ class StudyRunner:
                 "paper_T0": bounds["total"]["paper"], "paper_T3": bounds["network"]["T3"],
                 "exact_T1_plus_T2": bounds["total"]["exact"],
                 "measured_max": worst_settle.get("max"),
+                "measured_max_is_lower_bound": "max" in worst_settle["censored"]["lower_bounds"],
                 "fraction_above_T3": float(np.mean(np.max(data["settling_time"][ok], axis=1)
                                                    > bounds["network"]["T3"]))
                 if ok.any() else None},

@@ -53,3 +53,23 @@ def describe(x) -> dict:
         out[f"q{q:g}"] = value
         out[f"q{q:g}_ci"] = list(quantile_interval(finite, q))
     return out
+
+
+def describe_censored(x, horizon: float) -> dict:
+    """:func:`describe` of times that stop at ``horizon`` (a run still outside its band at the
+    end counts at the horizon: its true time is later). Adds ``censored``: how many are, and
+    which statistics are therefore only lower bounds (the mean and any at the horizon; a
+    quantile below the horizon is exact, since every censored value lies above it)."""
+    x = np.asarray(x, np.float64).ravel()
+    out = describe(x)
+    at = x >= horizon * (1 - 1e-9)
+    k = int(np.sum(at))
+    lower = []
+    if k and out["n"]:
+        lower = ["mean", "mean_ci"] + [key for key, value in out.items()
+                                       if key not in ("n", "n_infinite", "mean", "mean_ci",
+                                                      "std")
+                                       and np.max(value) >= horizon * (1 - 1e-9)]
+    out["censored"] = {"at": float(horizon), "count": k, "lower_bounds": lower}
+    return out
+

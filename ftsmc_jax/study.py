@@ -13,7 +13,7 @@ import json
 import math
 from pathlib import Path
 
-from ._output import first_difference, write_text_atomic
+from ._output import first_difference, value_at, write_text_atomic
 from .config import ConfigError, resolve_config
 from .config_keys import SEED_MAX  # noqa: F401 - the specs' seed limit, with the configuration's
 
@@ -127,11 +127,16 @@ def prepare_output(out_dir, manifest: dict, *, resume: bool, manifest_path: Path
     A new folder gets ``manifest`` (everything that determines the results) at
     ``manifest_path``. A folder that has one is refused unless ``resume`` is set (or
     ``shared``: another process of the same study made it), and refused with the first option
-    that differs if the run there was different."""
+    that differs if the run there was different. A folder that holds files but no such
+    manifest (another command's results) is refused: the two runs' files would mix."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out_dir}: exists and is not a directory")
     path = Path(manifest_path)
+    # (``shared``: the other processes may see the folder before process 0's manifest)
+    if not shared and not path.exists() and out.is_dir() and any(out.iterdir()):
+        raise ConfigError(f"--out {out_dir}: is not empty and holds no {what} (no "
+                          f"{path.relative_to(out)}); choose a new or an empty folder")
     if path.exists():
         old = json.loads(path.read_text())
         changed = first_difference(old, manifest)
@@ -140,7 +145,7 @@ def prepare_output(out_dir, manifest: dict, *, resume: bool, manifest_path: Path
                               "continue it, or choose another folder")
         if changed is not None:
             raise ConfigError(f"--resume: option {changed!r} differs from the run in "
-                              f"{out_dir} ({old.get(changed)!r} there)")
+                              f"{out_dir} ({value_at(old, changed)!r} there)")
         return True
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")

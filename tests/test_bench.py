@@ -252,3 +252,12 @@ def test_the_bench_programs_use_no_library_fusion(bench_report):
     for r in bench_report["results"]:
         if r["name"] == "forward":
             assert r["per_step"]["library_fusions"] == 0
+
+
+def test_bench_refuses_a_batch_that_cannot_fit_before_any_work():
+    from ftsmc_experiments.bench import BenchSpec, run_bench
+    from ftsmc_jax.config import ConfigError
+
+    with pytest.raises(ConfigError, match="^--batch: 1,000,000,000,000 trajectories"):
+        run_bench(BenchSpec(batch=(10**12,)), log=None)
+

@@ -92,3 +92,14 @@ def test_bounds_command_follows_overrides(capsys):
     assert main(["bounds", "--json", "--set", "controller.k4=[30, 50]"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert abs(report["reaching"]["paper"][0] - (1 / 15 + 1 / 60)) < 1e-12
+
+
+def test_bounds_command_json_is_strict_where_a_bound_is_infinite(capsys):
+    """k4 = 1e-320 (denormal): T1, which grows as 1/k4, overflows. JSON has no Infinity: null."""
+    def refuse(constant):
+        raise AssertionError(f"not JSON: {constant}")
+
+    assert main(["bounds", "--json", "--set", "controller.k4=[1e-320, 50]"]) == 0
+    report = json.loads(capsys.readouterr().out, parse_constant=refuse)
+    assert report["reaching"]["paper"][0] is None and report["total"]["paper"] is None
+    assert report["reaching"]["paper"][1] == pytest.approx(0.045, abs=1e-6)

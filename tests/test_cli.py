@@ -164,6 +164,40 @@ def test_an_out_that_cannot_be_written_is_refused_before_any_work(capsys, tmp_pa
                         str(out)], "--coordinator", out)
 
 
+def test_a_write_that_fails_at_run_time_is_one_line_and_leaves_the_output_untouched(
+        capsys, simulated, monkeypatch):
+    """The machine, not the input (a full disk at the end of the run): status 1, one line
+    naming the file, no traceback, and the output folder as it was (its files are staged)."""
+    import errno
+
+    from ftsmc_jax import _output
+
+    def full(path, obj):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
+    before = {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()}
+    monkeypatch.setattr(_output, "write_json", full)
+    assert main(["simulate", *SHORT, "--no-plots", "--out", str(simulated)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("ftsmc: error")]
+    assert errors == [err.splitlines()[-1]]     # after the run's progress lines
+    assert "No space left on device" in errors[0] and "metrics.json" in errors[0]
+    assert {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()} == before
+
+
+def test_a_study_in_another_commands_folder_is_refused(capsys, simulated):
+    """A Monte Carlo study or a tuning run (new or resumed) in the folder of a simulation:
+    their files would mix with its files. Refused, and the folder left as it was."""
+    before = {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()}
+    for cmd in (["montecarlo", "--n", "4", "--resume"], ["montecarlo", "--n", "4"],
+                ["tune", "--resume"]):
+        assert main([*cmd, "--out", str(simulated)]) == 2, cmd
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "is not empty and holds no" in err[0], err
+    assert {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()} == before
+
+
 def test_failed_run_leaves_an_existing_output_untouched(capsys, simulated):
     before = {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()}
     assert main(["simulate", "--set", "rbf.width=-1", "--out", str(simulated)]) == 2

@@ -57,7 +57,7 @@ def test_summary_states_the_comparison_with_T3(result):
         r = result["runs"][key]
         assert f"{T3:.3f}" in line
         within = r["sup_settling_time"] <= T3 and r["not_settled"] == 0
-        assert ("NOT within" not in line) is within
+        assert ("NOT within" not in line) is (within or r["within_paper_T3"] is None)
 
 
 def test_the_settling_slope_leaves_out_starts_inside_the_band():
@@ -75,6 +75,32 @@ def test_the_settling_slope_leaves_out_starts_inside_the_band():
     assert r["settling_slope"]["slope"] == pytest.approx(0.5, rel=1e-12)
 
 
+def test_a_run_cut_off_by_the_horizon_makes_the_supremum_a_lower_bound():
+    """A run still outside the band at the horizon counts at the horizon: the sentence says
+    "at least" and "NOT within", and the slope leaves that run out."""
+    from ftsmc_experiments.fixed_time import _sentence, _summarise
+
+    m = np.geomspace(0.01, 3.0, 6)
+    settle = (0.2 * m**0.5)[:, None] * np.ones(2)
+    t1, t2, b = np.full(2, 0.1), np.full(2, 0.2), {"paper_T0": 1.0, "paper_T3": 10.0}
+    args = (np.full((6, 2), 0.05), None, np.zeros(6, bool), m, t1, t2, b, 5.0, None)
+    whole = _summarise("ntsmc", "ideal", *args[:1], settle, *args[2:])
+    assert not whole["sup_settling_time_is_lower_bound"] and whole["within_paper_T3"]
+    assert "at least" not in _sentence(whole, b) and "NOT" not in _sentence(whole, b)
+    settle[-1, 1] = 5.0             # the largest start: joint 2 outside the band at t = 5 s
+    cut = _summarise("ntsmc", "ideal", *args[:1], settle, *args[2:])
+    line = _sentence(cut, b)
+    # T3 = 10 s lies beyond the horizon: whether that run settles within it is unknown
+    assert cut["sup_settling_time_is_lower_bound"] and cut["within_paper_T3"] is None
+    assert cut["not_settled"] == 1 and "at least 5.0000 s" in line and "undetermined" in line
+    assert "1 run did not settle" in line and "NOT" not in line
+    b_short = {"paper_T0": 1.0, "paper_T3": 4.0}    # T3 inside the horizon: it did not
+    assert _summarise("ntsmc", "ideal", *args[:1], settle, *args[2:6], b_short, *args[7:])[
+        "within_paper_T3"] is False
+    assert cut["settling_slope"]["n"] == 5 and cut["settling_slope"]["slope"] == pytest.approx(
+        0.5, rel=1e-12)
+
+
 def test_log_log_slope_of_a_power_law():
     x = np.geomspace(0.01, 3, 12)
     s = log_log_slope(x, 2.0 * x**0.7)
@@ -83,7 +109,9 @@ def test_log_log_slope_of_a_power_law():
 
 @pytest.mark.parametrize("bad, where", [(["--e0-min", "1", "--e0-max", "0.5"], "--e0-max"),
                                         (["--controllers", "pid"], "--controllers"),
-                                        (["--n", "1"], "--n")])
+                                        (["--n", "1"], "--n"),
+                                        # 2 x 10^12 runs at once cannot fit in memory
+                                        (["--n", "1000000000000"], "--n")])
 def test_bad_options(bad, where, tmp_path, capsys):
     assert main(["fixed-time", "--out", str(tmp_path / "x"), *bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -168,6 +168,11 @@ def test_two_processes_share_one_study(reference, tmp_path):
     (["--chunk", "0"], "--chunk"),
     (["--workers", "0"], "--workers"),
     (["--process-id", "2", "--num-processes", "2"], "--process-id"),
+    # sizes: one trajectory's network; a queue's lanes of it (1.6 GB each); a queue's lanes
+    # of the stiff fallback's Jacobian (two ~40,000^2 matrices each, 26 GB)
+    (["--set", "rbf.nodes=100000000000"], "rbf.nodes"),
+    (["--set", "rbf.nodes=100000000", "--set", "simulation.stiff_fallback=none"], "rbf.nodes"),
+    (["--set", "rbf.nodes=20000"], "simulation.stiff_fallback"),
 ])
 def test_bad_options_end_with_status_2(bad, where, tmp_path, capsys):
     out = tmp_path / "never"
@@ -352,7 +357,9 @@ def test_the_size_check_passes_a_table_that_fits(tmp_path):
 def test_resume_refuses_a_changed_study(reference, capsys):
     assert main([*STUDY, "--chunk", str(N), "--keep", "2", "--out", str(reference),
                  "--resume", "--set", "controller.k1=[40, 20]"]) == 2
-    assert "'config'" in capsys.readouterr().err
+    err = capsys.readouterr().err.strip().splitlines()
+    # the key that changed and its value there, not the whole configuration
+    assert len(err) == 1 and "'config.controller.k1'" in err[0] and "([50.0, 20.0] there)" in err[0]
 
 
 # ----------------------------------------------------------------------------- pieces
@@ -375,6 +382,23 @@ def test_describe_matches_numpy_and_brackets_quantiles():
     lo, hi = d["q0.9_ci"]
     assert lo <= 1.2815515655446004 <= hi and hi - lo < 0.1
     assert quantile_interval(np.sort(x[:10]), 0.999)[1] == np.sort(x[:10])[-1]
+
+
+def test_times_cut_off_by_the_horizon_mark_their_statistics_as_lower_bounds():
+    """Exponential times cut at the horizon 2: a quantile below it equals the uncut sample's
+    (every cut value lies above it); the mean, the max and the quantiles at it are marked."""
+    from ftsmc_jax.stats import describe_censored
+
+    x = np.random.default_rng(1).exponential(1.0, 4000)
+    cut = np.minimum(x, 2.0)
+    d, full = describe_censored(cut, 2.0), describe(x)
+    assert d["censored"]["count"] == int(np.sum(x >= 2.0)) > 400   # ~13.5 %
+    assert d["q0.5"] == full["q0.5"] and d["q0.5_ci"] == full["q0.5_ci"]
+    assert d["mean"] < full["mean"]
+    assert set(d["censored"]["lower_bounds"]) == {"mean", "mean_ci", "max", "q0.9", "q0.9_ci",
+                                                  "q0.99", "q0.99_ci", "q0.999", "q0.999_ci"}
+    whole = describe_censored(cut[cut < 1.5], 2.0)
+    assert whole["censored"] == {"at": 2.0, "count": 0, "lower_bounds": []}
 
 
 @pytest.fixture(scope="module")

@@ -139,6 +139,9 @@ def test_report_lists_every_model_choice_with_measured_effects(out, results, rec
     assert [i.split()[0] for i in items] == [f"8.{k}" for k in range(1, 12)]
     for it in results["model_choices"]:
         assert f"| {it['item']} | {it['choice']} |" in report
+    # the step as configured (+0.05 rad at reference.step_time, here 0.5 s)
+    assert results["model_choices"][8]["choice"] == (
+        "+0.05 rad in both joints' reference at t = 0.5 s")
     effects = {it["item"].split()[0]: it["effect"] for it in results["model_choices"]}
     # force amplitude, RBF centres and e'' source: the measured e_ss of the ablation runs
     for item, run in (("8.4", "force_0"), ("8.4", "force_1"), ("8.5", "centres_narrow"),
@@ -147,11 +150,15 @@ def test_report_lists_every_model_choice_with_measured_effects(out, results, rec
             assert f"{float(x):.3g}" in effects[item], (item, run)
 
 
-def test_bad_input_writes_nothing(tmp_path, capsys):
+@pytest.mark.parametrize("bad, where", [(["controller.alpha1=1.5"], "controller.alpha1"),
+                                        # the step of Figs. 8-9 after the horizon (20 s > 1 s)
+                                        (["simulation.t_final=1"], "reference.step_time")])
+def test_bad_input_writes_nothing(bad, where, tmp_path, capsys):
     target = tmp_path / "never"
-    assert main(["reproduce", "--set", "controller.alpha1=1.5", "--out", str(target)]) == 2
+    sets = [x for key in bad for x in ("--set", key)]
+    assert main(["reproduce", *sets, "--out", str(target)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "controller.alpha1" in err[0]
+    assert len(err) == 1 and where in err[0]
     assert not target.exists() and os.listdir(tmp_path) == []
 
 
@@ -175,3 +182,43 @@ def test_sign_reversals_and_estimate_quality():
     w = np.stack([np.sin(t), np.cos(t)], axis=1)
     q = estimate_quality({"t": t, "disturbance": w, "disturbance_estimate": 0.5 * w}, 0.0)
     assert q["relative_error"] == pytest.approx([0.5, 0.5], rel=1e-9)
+
+
+def test_a_time_cut_off_by_the_horizon_leaves_its_claims_undetermined():
+    """A band-exit time at the horizon is only a lower bound: a claim it decides is
+    undetermined where the horizon comes before the claim's limit, and decided where the
+    other side is known (a time that settled before the one cut off is smaller)."""
+    from ftsmc_experiments.paper_report import evaluate_claims
+
+    def run(settle, conv):
+        return {"settling_time": settle, "rise_time": [0.1, 0.1],
+                "steady_state_error": [1e-4, 1e-4], "convergence_time": conv}
+
+    def claims(horizon, ntsmc_settle):
+        m = {"proposed": run([0.2, 0.2], [0.5, 0.1]),
+             "ntsmc": run(ntsmc_settle, [0.5, 0.5]),
+             "proposed_limited": run([0.3, 0.3], [0.1, 0.1]),
+             "ntsmc_limited": run([0.5, 0.5], [0.5, 0.5]),
+             "start_0.1_0.1": run([0.2, 0.2], [0.5, 0.5]),
+             "start_0.1_0": run([0.2, 0.2], [0.45, 0.45]), "no_network": run([0.2] * 2, [0.1] * 2)}
+        m["no_network"]["steady_state_error"] = [1e-3, 1e-3]
+        s = {"metrics": m, "bounds": {"network": {"T3": 0.953}, "total": {"paper": 0.83}},
+             "estimate": {"relative_error": [0.1, 0.1]}, "torque_sign_reversals": [0, 0],
+             "reference_sign_changes": [0, 0],
+             "step": {k: {"recovery_time": [0.1, 0.1], "peak_error": [0.01, 0.01]}
+                      for k in ("network", "no_network")}}
+        if horizon is not None:
+            s["horizon"] = horizon
+        return {c["id"]: c["holds"] for c in evaluate_claims(s)}
+
+    uncut = claims(None, [0.5, 0.5])        # no horizon given: every time taken as measured
+    assert uncut["within_T3"] is True and uncut["start_independent"] is True
+    assert uncut["near_zero_within_0.15"] is False and uncut["other_starts_0.6"] is True
+    cut = claims(0.5, [0.5, 0.5])           # the 0.5 s times are cut off by a 0.5 s horizon
+    assert cut["within_T3"] is None          # T3 = 0.953 s lies beyond the horizon
+    assert cut["start_independent"] is None and cut["other_starts_0.6"] is None
+    assert cut["near_zero_within_0.15"] is False    # at least 0.5 s: more than 0.15 s
+    assert cut["proposed_vs_ntsmc_settling_time"] is True   # 0.2 s against at least 0.5 s
+    assert claims(0.2, [0.2, 0.1])["proposed_vs_ntsmc_settling_time"] is False
+    both = claims(0.2, [0.2, 0.2])          # both cut off at 0.2 s: unknown which is smaller
+    assert both["proposed_vs_ntsmc_settling_time"] is None

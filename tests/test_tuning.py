@@ -225,6 +225,7 @@ def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monke
 
 @pytest.mark.parametrize("bad, where", [(["--steps", "0"], "--steps"),
                                         (["--budget", "-1"], "--budget"),
+                                        (["--budget", "1e-300"], "--budget"),
                                         (["--bound", "loose"], "--bound"),
                                         (["--lr", "nan"], "--lr"),
                                         (["--risk", "cvar:1"], "--risk"),
@@ -232,7 +233,18 @@ def test_interrupted_run_resumes_to_the_identical_history(tuned, tmp_path, monke
                                         (["--baselines", "nelder_mead"], "--baselines"),
                                         (["--verify", "-1"], "--verify"),
                                         (["--baseline-seconds", "0"], "--baseline-seconds"),
-                                        (["--limit-weight", "-1"], "--limit-weight")])
+                                        (["--limit-weight", "-1"], "--limit-weight"),
+                                        # the gradient keeps a state per step and trajectory
+                                        (["--batch", "1000000000"], "--batch"),
+                                        # a draw of 8 / 1e-15 scenarios ranked per step
+                                        (["--risk", "cvar:0.999999999999999"], "--risk"),
+                                        # options that would have no effect
+                                        (["--budget", "1", "--no-budget"], "--no-budget"),
+                                        (["--baseline", "5", "--baselines", "cma_es"],
+                                         "--baseline"),
+                                        (["--baseline-seconds", "5", "--baselines", "none"],
+                                         "--baseline-seconds"),
+                                        (["--no-tail-screen"], "--no-tail-screen")])
 def test_bad_options(bad, where, tmp_path, capsys):
     assert main(["tune", "--out", str(tmp_path / "x"), *bad]) == 2
     err = capsys.readouterr().err.strip().splitlines()

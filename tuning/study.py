@@ -33,7 +33,7 @@ from ftsmc_jax import controllers, study
 from ftsmc_jax._output import write_json, write_text_atomic
 from ftsmc_jax._process_cache import ProcessCache
 from ftsmc_jax.bounds import paper_total_bound
-from ftsmc_jax.builders import build_gains, build_setup
+from ftsmc_jax.builders import build_gains, build_setup, check_batch_fits
 from ftsmc_jax.config import ConfigError, to_toml
 from ftsmc_jax.forces import FAMILIES
 from ftsmc_jax.montecarlo import check_fits
@@ -137,6 +137,18 @@ class TuneSpec(study.ConfiguredSpec):
             study.fail("tail_screen", f"expected true or false, got {self.tail_screen!r}")
         if self.baseline_seconds is not None:
             study.check_number(self.baseline_seconds, "baseline_seconds", above=0)
+        # options that would be ignored: refused rather than silently without effect
+        if self.budget is not None and self.no_budget:
+            study.fail("no_budget", f"tunes without a budget, but --budget {self.budget:g} "
+                       "sets one; give one of the two")
+        if self.baseline is not None and "random_search" not in self.baselines:
+            study.fail("baseline", "sets random search's candidates, but --baselines leaves "
+                       "random search out")
+        if self.baseline_seconds is not None and not self.baselines:
+            study.fail("baseline_seconds", "times the baselines, but --baselines names none")
+        if not self.tail_screen and parse_risk(self.risk).level is None:
+            raise ConfigError(f"--no-tail-screen: turns off the tail screening of a tail risk; "
+                              f"--risk {self.risk} has none")
 
     def resolved(self) -> "TuneSpec":
         """This spec with the task's default learning rate filled in (:func:`default_lr`),
@@ -242,8 +254,17 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     kind = cfg["controller"]["kind"]
     if not controllers.lookup(kind).has_fixed_time_gains:
         raise ConfigError(f"controller.kind: the tuner tunes the FTSMC gains; {kind} has none")
+    dt = cfg["simulation"]["dt"]
+    if spec.budget is not None and not spec.no_budget and spec.budget < dt:
+        # scaling the gains to a budget below one step overflows them (1e-300 s: NaN)
+        study.fail("budget", f"must be at least simulation.dt ({dt:g} s): a settling time "
+                   f"shorter than one step cannot be resolved, got {spec.budget:g}")
     out = Path(out_dir)
-    # the verification studies come last: their size is refused before any tuning
+    # the gradient's stored states, and the verification studies that come last: their
+    # sizes are refused before any tuning
+    check_batch_fits(cfg, spec.batch, "--batch", gradient=True)
+    if spec.tail_screen:    # the draw ranked per step runs forward at once
+        check_batch_fits(cfg, parse_risk(spec.risk).screen_size(spec.batch), "--risk")
     check_fits(spec.verify, len(cfg["arm"]["masses"]), out, option="--verify")
     study.prepare_output(out, manifest(spec, cfg), resume=spec.resume,
                          manifest_path=out / MANIFEST, what="tuning run")

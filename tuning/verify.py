@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import csv
+import os
 from pathlib import Path
 
 import numpy as np
@@ -59,10 +60,13 @@ def verify(spec, configs: dict, out: Path, n: int, log=None) -> dict:
 
     def one(name, cfg):
         folder = out / "verify" / name
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / "config.toml"
+        # the configuration goes in beside the study once the study has claimed its folder
+        # (a study refuses a folder that holds files but no study of its own)
+        path = out / "verify" / f".{name}.config.toml"
+        path.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(path, to_toml(cfg))
         run_montecarlo(verification_spec(spec, path, n, workers), folder, log=None)
+        os.replace(path, folder / "config.toml")
         return summarise(folder / "scenarios.csv")
 
     if log:

@@ -20,6 +20,9 @@ import time
 from pathlib import Path
 
 EXIT_BAD_INPUT = 2
+#: what a run stopped part way leaves (outputs are staged, chunks and steps kept atomically)
+NOTHING_HALF_WRITTEN = ("no partial results written (montecarlo and tune keep their finished "
+                        "chunks or steps: add --resume to continue)")
 
 #: Commands that run without the kept compiled programs (compile_cache.py): ``config``
 #: compiles nothing; ``bench`` and ``throughput`` report compile times, which a program loaded
@@ -156,8 +159,10 @@ def cmd_bounds(args) -> int:
     from ftsmc_jax.builders import build_gains
 
     report = bounds_report(build_gains(cfg, jnp.float64), cfg["bounds"]["theta"])
-    if args.json:
-        print(json.dumps(report))
+    if args.json:       # strict JSON: a bound that is not finite prints as null
+        from ftsmc_jax._output import json_safe
+
+        print(json.dumps(json_safe(report), allow_nan=False))
         return 0
     n = len(report["reaching"]["paper"])
     print("Fixed-time bounds (s)            " + "".join(f"joint {i + 1:<8}" for i in range(n)))
@@ -296,7 +301,11 @@ def main(argv=None) -> int:
     except (UsageError, ConfigError, NotADirectoryError, TimeoutError) as exc:
         print(f"ftsmc: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as exc:     # the machine, not the input: a full disk, a folder removed
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"ftsmc: error: {exc.strerror or exc}{where}; {NOTHING_HALF_WRITTEN}",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
-        print("ftsmc: interrupted; no partial results written (montecarlo and tune keep "
-              "their finished chunks or steps: add --resume to continue)", file=sys.stderr)
+        print(f"ftsmc: interrupted; {NOTHING_HALF_WRITTEN}", file=sys.stderr)
         return 130

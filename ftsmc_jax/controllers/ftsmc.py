@@ -9,6 +9,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
+from .._machine import check_lanes_fit
 from .._powers import sig_pow
 from .._pytree import pytree_dataclass
 from ..arm import ArmTerms
@@ -142,6 +143,16 @@ def _check_centers(cfg):
         raise ConfigError(f"rbf.centers: must be [lo, hi] with lo < hi (got {[lo, hi]!r})")
 
 
+def _check_nodes(cfg):
+    """One trajectory's weights ``Wt`` (n x nodes), times the copies its loop holds, must fit
+    in memory (checked only for the law that has the network)."""
+    if cfg["controller"]["kind"] != FTSMCRBF.name:
+        return
+    width = 8 if cfg["simulation"]["precision"] == "float64" else 4
+    weights = len(cfg["arm"]["masses"]) * cfg["rbf"]["nodes"] * width
+    check_lanes_fit(1, weights, cfg["simulation"]["method"], "rbf.nodes")
+
+
 RBF_SECTION = Section("rbf", (
     Key("nodes", 16, INTEGER, minimum=1, help="number of RBF nodes"),
     Key("width", 1.5, rule=POSITIVE, help="basis width b"),
@@ -153,4 +164,5 @@ RBF_SECTION = Section("rbf", (
         help="the e'' fed to the network"),
     Key("filter_time_constant", 1e-3, rule=POSITIVE, unit="s",
         help="velocity filter that estimates q''"),
-), help="the network of the proposed law (`ftsmc-rbf`)", checks=(_check_centers,))
+), help="the network of the proposed law (`ftsmc-rbf`)",
+    checks=(_check_centers, _check_nodes))
