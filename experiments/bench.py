@@ -23,6 +23,7 @@ from .loop_hlo import loops, step_counts
 
 DEFAULT_BATCHES = (1, 64, 1024, 4096, 16384)
 QUICK_BATCHES = (1, 64, 1024)
+DEFAULT_STEPS, QUICK_STEPS = 400, 100
 PRECISIONS = ("float64", "float32")
 
 
@@ -30,16 +31,18 @@ PRECISIONS = ("float64", "float32")
 class BenchSpec(study.Spec):
     """What ``ftsmc bench`` measures (field names = its options): ``batch`` sizes (None:
     ``DEFAULT_BATCHES``, or ``QUICK_BATCHES`` with ``quick``), uniform ``steps`` after the
-    graded start (at most 100 with ``quick``), ``precision``s (None: both), ``repeats``."""
+    graded start (None: ``DEFAULT_STEPS``, or ``QUICK_STEPS`` with ``quick``; given, they
+    are run with ``quick`` too), ``precision``s (None: both), ``repeats``."""
 
     batch: tuple[int, ...] | None = None
-    steps: int = 400
+    steps: int | None = None
     precision: tuple[str, ...] | None = None
     repeats: int = 3
     quick: bool = False
 
     def check(self) -> None:
-        study.check_int(self.steps, "steps", minimum=1)
+        if self.steps is not None:
+            study.check_int(self.steps, "steps", minimum=1)
         study.check_int(self.repeats, "repeats", minimum=1)
         for b in self.batch or ():
             study.check_int(b, "batch", minimum=1)
@@ -52,7 +55,9 @@ class BenchSpec(study.Spec):
 
     @property
     def uniform_steps(self) -> int:
-        return min(self.steps, 100) if self.quick else self.steps
+        if self.steps is not None:     # asked for: never cut to the quick run's silently
+            return self.steps
+        return QUICK_STEPS if self.quick else DEFAULT_STEPS
 
     @property
     def precisions(self) -> tuple[str, ...]:

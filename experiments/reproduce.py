@@ -296,5 +296,3 @@ def _figure_section(s, cfg):
     for name in s["figures"]:
         lines += [f"### {name}", "", f"![{name}]({name})", "", text.get(name, ""), ""]
     return lines
-
-

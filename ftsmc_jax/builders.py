@@ -158,4 +158,3 @@ def check_batch_fits(cfg, lanes: int, option: str, method: str | None = None,
                   else cfg["simulation"]["max_steps"])
     check_lanes_fit(lanes, state, method, option, stored_steps=stored,
                     jacobian_bytes=jacobian if method != "rk4" else 0)
-

@@ -504,16 +504,19 @@ class StudyRunner:
     # ------------------------------------------------------------------ merge
     @staticmethod
     def inaccurate(data) -> np.ndarray:
-        """Flagged by error control (none on the fixed grid): neither settled nor failed."""
+        """Flagged by error control (none on the fixed grid): neither settled nor failed,
+        unless it diverged."""
         if "inaccurate" not in data:
             return np.zeros(data["index"].shape, bool)
         return data["inaccurate"].astype(bool)
 
     def failed(self, data) -> np.ndarray:
-        """Diverged, or not settled by the horizon (outside the settling band at the end);
-        never a trajectory flagged inaccurate."""
+        """Diverged, or not settled by the horizon (outside the settling band at the end). A
+        trajectory flagged inaccurate is not judged on its settling, but a non-finite state or
+        signal is a failure whatever the integrator did (an initial error of 1e300 rad: the
+        torque overflows at t = 0, and every step is forced at the floor)."""
         not_settled = np.any(data["settling_time"] >= self.t_final * (1 - 1e-9), axis=1)
-        return (data["diverged"].astype(bool) | not_settled) & ~self.inaccurate(data)
+        return data["diverged"].astype(bool) | (not_settled & ~self.inaccurate(data))
 
     def csv_text(self, data) -> str:
         adaptive = "inaccurate" in data
@@ -595,7 +598,8 @@ class StudyRunner:
                 "stiff_reruns": int(data["stiff_rerun"].sum()),
                 "inaccurate": {"definition": "the step size collapsed (stalled: halted by the "
                                "pace check), max_steps used up, or a step forced at the "
-                               "smallest step size; counted neither as settled nor as failed",
+                               "smallest step size; counted neither as settled nor as failed "
+                               "unless it diverged",
                                "count": ki, "rate": ki / self.n,
                                "ci95": list(wilson_interval(ki, self.n))}}
 

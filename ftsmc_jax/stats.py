@@ -72,4 +72,3 @@ def describe_censored(x, horizon: float) -> dict:
                                        and np.max(value) >= horizon * (1 - 1e-9)]
     out["censored"] = {"at": float(horizon), "count": k, "lower_bounds": lower}
     return out
-

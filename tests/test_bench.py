@@ -261,3 +261,11 @@ def test_bench_refuses_a_batch_that_cannot_fit_before_any_work():
     with pytest.raises(ConfigError, match="^--batch: 1,000,000,000,000 trajectories"):
         run_bench(BenchSpec(batch=(10**12,)), log=None)
 
+
+def test_steps_asked_for_are_run_with_quick_too():
+    """--quick's 100 steps are a default: --steps 300 with it ran 100 without a word."""
+    from ftsmc_experiments.bench import BenchSpec
+
+    assert BenchSpec().uniform_steps == 400 and BenchSpec(quick=True).uniform_steps == 100
+    assert BenchSpec(quick=True, steps=300).uniform_steps == 300
+    assert BenchSpec(quick=True).batches == (1, 64, 1024)

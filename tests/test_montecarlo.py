@@ -384,6 +384,21 @@ def test_describe_matches_numpy_and_brackets_quantiles():
     assert quantile_interval(np.sort(x[:10]), 0.999)[1] == np.sort(x[:10])[-1]
 
 
+def test_a_diverged_trajectory_is_a_failure_even_when_flagged():
+    """Flagged trajectories are not judged on their settling, but a non-finite state is a
+    failure whatever the integrator did (``--e0 1e300``: every one diverged and flagged, and
+    the failure rate was 0)."""
+    from types import SimpleNamespace
+
+    runner = SimpleNamespace(t_final=1.0, inaccurate=StudyRunner.inaccurate)
+    data = {"index": np.arange(5), "diverged": np.array([0, 0, 1, 1, 0]),
+            "inaccurate": np.array([0, 1, 1, 0, 0]),
+            "settling_time": np.array([[0.5, 0.5], [1.0, 0.2], [0.5, 0.5], [0.5, 0.5],
+                                       [0.3, 1.0]])}
+    np.testing.assert_array_equal(StudyRunner.failed(runner, data),
+                                  [False, False, True, True, True])
+
+
 def test_times_cut_off_by_the_horizon_mark_their_statistics_as_lower_bounds():
     """Exponential times cut at the horizon 2: a quantile below it equals the uncut sample's
     (every cut value lies above it); the mean, the max and the quantiles at it are marked."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 
-from ..bench import PRECISIONS, BenchSpec, run_bench
+from ..bench import DEFAULT_STEPS, PRECISIONS, QUICK_STEPS, BenchSpec, run_bench
 from . import defaults, spec_from_args
 
 D = defaults(BenchSpec)
@@ -14,10 +14,12 @@ D = defaults(BenchSpec)
 def add_arguments(p):
     p.add_argument("--batch", type=int, action="append", help="batch size (repeatable)")
     p.add_argument("--steps", type=int, default=D["steps"],
-                   help=f"uniform steps after the graded start (default {D['steps']})")
+                   help=f"uniform steps after the graded start (default {DEFAULT_STEPS}, "
+                        f"{QUICK_STEPS} with --quick)")
     p.add_argument("--precision", choices=PRECISIONS, action="append")
     p.add_argument("--repeats", type=int, default=D["repeats"])
-    p.add_argument("--quick", action="store_true", help="batches 1, 64, 1024; 100 steps")
+    p.add_argument("--quick", action="store_true",
+                   help=f"batches 1, 64, 1024; {QUICK_STEPS} steps unless --steps is given")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
 
