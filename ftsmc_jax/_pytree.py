@@ -26,8 +26,19 @@ def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
 
 
 def tree_stack(trees):
-    """Stack a list of pytrees of one structure into one (a new leading axis on every leaf)."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)
+    """Stack a list of pytrees of one structure into one (a new leading axis on every leaf).
+
+    Concrete leaves are stacked by numpy: ``jnp.stack`` of N arrays compiles a concatenation
+    of N operands for each N and leaf shape (measured: 11.5 s for 2,000 scenarios, against
+    0.73 ms each to build them). Traced leaves (inside ``jit``) go to ``jnp.stack``."""
+    import numpy as np
+
+    def stack(*leaves):
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return jnp.stack(leaves)
+        return jnp.asarray(np.stack([np.asarray(x) for x in leaves]))
+
+    return jax.tree_util.tree_map(stack, *trees)
 
 
 def tree_select(flag, new, old):

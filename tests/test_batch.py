@@ -60,3 +60,22 @@ def test_reordering_the_batch_changes_no_trajectory(batch):
     b = batched(setup.system, shuffled)
     for x, y in zip(jax.tree_util.tree_leaves(summary(a)), jax.tree_util.tree_leaves(summary(b))):
         np.testing.assert_array_equal(np.asarray(x)[perm], np.asarray(y))
+
+
+def test_stacked_scenarios_are_the_scenarios_bit_for_bit_inside_jit_and_out():
+    """``stack_scenarios`` stacks concrete leaves by numpy (``jnp.stack`` of N arrays
+    compiled an N-operand concatenation: 11.5 s for 2,000 scenarios) and traced ones by
+    ``jnp.stack``: the same values, dtypes and shapes either way."""
+    import jax.numpy as jnp
+
+    cfg = resolve_config(values={"disturbance.kind": "multisine"})
+    scenarios = [build_scenario(cfg, index=i) for i in range(5)]
+    stacked = stack_scenarios(scenarios)
+    traced = jax.jit(lambda *s: stack_scenarios(list(s)))(*scenarios)
+    for got, inside, *one in zip(jax.tree_util.tree_leaves(stacked),
+                                 jax.tree_util.tree_leaves(traced),
+                                 *map(jax.tree_util.tree_leaves, scenarios)):
+        want = np.stack([np.asarray(x) for x in one])
+        assert got.dtype == inside.dtype == want.dtype and got.shape == want.shape
+        np.testing.assert_array_equal(np.asarray(got), want)
+        np.testing.assert_array_equal(np.asarray(inside), want)
