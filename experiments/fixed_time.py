@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Callable
 
 from ftsmc_jax import controllers, study
+from ftsmc_jax.stats import at_horizon
 from ftsmc_jax.xla_options import jit
 
 PLANTS = ("uncertain", "ideal")
@@ -283,7 +284,7 @@ def figure(result, path):
             ax.plot(m, worst, "o-", color=c, ms=3.5, lw=1.0,
                     label=f"{r['controller']}: settling (worst joint)")
             # a run still outside the band at the horizon: its settling time is at least that
-            cut = worst >= result["t_final"] * (1 - 1e-9)
+            cut = at_horizon(worst, result["t_final"])
             if cut.any():
                 ax.plot(m[cut], worst[cut], "^", color=c, ms=7, mec="k", mew=0.6,
                         label=f"{r['controller']}: not settled by the horizon (lower bound)")

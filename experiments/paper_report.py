@@ -11,6 +11,8 @@ import csv
 import io
 import math
 
+from ftsmc_jax.stats import at_horizon
+
 # The paper's reported numbers (Table 1 and the text of Section 5; docs/model.md §9).
 PAPER = {
     "table1": {("proposed", 0): (0.32, 0.38, 7.85e-6), ("ntsmc", 0): (1.96, 2.05, 1.57e-3),
@@ -93,7 +95,7 @@ def evaluate_claims(s: dict) -> list[dict]:
     horizon = s.get("horizon", math.inf)
 
     def cut(v) -> bool:
-        return v >= horizon * (1 - 1e-9)
+        return bool(at_horizon(v, horizon))
 
     def all_of(verdicts):
         """Every verdict holds: False if one fails, else None if one is undetermined."""

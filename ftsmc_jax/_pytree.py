@@ -9,6 +9,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def pytree_dataclass(cls=None, *, static: tuple[str, ...] = ()):
@@ -31,8 +32,6 @@ def tree_stack(trees):
     Concrete leaves are stacked by numpy: ``jnp.stack`` of N arrays compiles a concatenation
     of N operands for each N and leaf shape (measured: 11.5 s for 2,000 scenarios, against
     0.73 ms each to build them). Traced leaves (inside ``jit``) go to ``jnp.stack``."""
-    import numpy as np
-
     def stack(*leaves):
         if any(isinstance(x, jax.core.Tracer) for x in leaves):
             return jnp.stack(leaves)

@@ -117,9 +117,9 @@ def build_setup(cfg) -> Setup:
 
 def lane_state_bytes(cfg) -> tuple[int, int]:
     """The bytes of one trajectory's loop state (q, q' and the controller's own state, e.g.
-    the network's weights) and, under the stiff pair, of its Jacobian and LU factors (two
-    square matrices of the state's size). From the shapes alone: nothing is allocated, so it
-    can size a network too large to build."""
+    the network's weights) and of the stiff pair's Jacobian and LU factors, should that pair
+    run (two square matrices of the state's size). From the shapes alone: nothing is
+    allocated, so it can size a network too large to build."""
     from .closed_loop import initial_state
 
     dtype = dtype_of(cfg)
@@ -132,11 +132,7 @@ def lane_state_bytes(cfg) -> tuple[int, int]:
     leaves = jax.tree_util.tree_leaves(shapes)
     values = sum(math.prod(x.shape) for x in leaves)
     width = jnp.dtype(dtype).itemsize
-    sim = cfg["simulation"]
-    # the stiff pair runs as the method or as Dormand-Prince's fallback
-    stiff = sim["method"] == "rodas4" or (sim["method"] == "dopri5"
-                                          and sim["stiff_fallback"] == "rodas4")
-    return values * width, (2 * values * values * width if stiff else 0)
+    return values * width, 2 * values * values * width
 
 
 def check_batch_fits(cfg, lanes: int, option: str, method: str | None = None,
@@ -148,7 +144,11 @@ def check_batch_fits(cfg, lanes: int, option: str, method: str | None = None,
     ``max_steps`` that an error-controlled pair's differentiable loop scans over."""
     state, jacobian = lane_state_bytes(cfg)
     method = method or cfg["simulation"]["method"]
-    if (not gradient and method == "dopri5" and jacobian
+    # the stiff pair runs forward as the method or as Dormand-Prince's fallback
+    fallback = method == "dopri5" and cfg["simulation"]["stiff_fallback"] == "rodas4"
+    if gradient or not (method == "rodas4" or fallback):
+        jacobian = 0
+    if (fallback and jacobian
             and lanes * state * FORWARD_STATE_COPIES[method] <= memory_bytes()):
         # only the stiff fallback's Jacobian does not fit: say how to go without it
         option = f"{option} (or simulation.stiff_fallback = \"none\")"
@@ -157,4 +157,4 @@ def check_batch_fits(cfg, lanes: int, option: str, method: str | None = None,
         stored = (build_grid(cfg).n_steps if method == "rk4"
                   else cfg["simulation"]["max_steps"])
     check_lanes_fit(lanes, state, method, option, stored_steps=stored,
-                    jacobian_bytes=jacobian if method != "rk4" else 0)
+                    jacobian_bytes=jacobian)

@@ -55,7 +55,7 @@ from .lane_queue import per_lane, queue_runner, rerun_where
 from .simulator import adaptive_pieces, is_adaptive, simulator, stiff_fallback, stiff_remedy
 from .scenarios import REGIONS, ScenarioDistribution, draw_scenario
 from .schema import montecarlo_rtol, trajectory_bytes
-from .stats import describe, describe_censored, wilson_interval
+from .stats import at_horizon, describe, describe_censored, wilson_interval
 from .xla_options import jit
 
 DRAW_FIELDS = ("e0", "de0", "force_amplitude", "mass_error", "coriolis_error",
@@ -515,7 +515,7 @@ class StudyRunner:
         trajectory flagged inaccurate is not judged on its settling, but a non-finite state or
         signal is a failure whatever the integrator did (an initial error of 1e300 rad: the
         torque overflows at t = 0, and every step is forced at the floor)."""
-        not_settled = np.any(data["settling_time"] >= self.t_final * (1 - 1e-9), axis=1)
+        not_settled = np.any(at_horizon(data["settling_time"], self.t_final), axis=1)
         return data["diverged"].astype(bool) | (not_settled & ~self.inaccurate(data))
 
     def csv_text(self, data) -> str:

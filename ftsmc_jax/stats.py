@@ -55,6 +55,12 @@ def describe(x) -> dict:
     return out
 
 
+def at_horizon(times, horizon: float):
+    """Where a band-exit time is the horizon itself (to 1e-9 relative): the run was still
+    outside its band at the end, so its true time is later (a censored value)."""
+    return np.asarray(times) >= horizon * (1 - 1e-9)
+
+
 def describe_censored(x, horizon: float) -> dict:
     """:func:`describe` of times that stop at ``horizon`` (a run still outside its band at the
     end counts at the horizon: its true time is later). Adds ``censored``: how many are, and
@@ -62,13 +68,12 @@ def describe_censored(x, horizon: float) -> dict:
     quantile below the horizon is exact, since every censored value lies above it)."""
     x = np.asarray(x, np.float64).ravel()
     out = describe(x)
-    at = x >= horizon * (1 - 1e-9)
-    k = int(np.sum(at))
+    k = int(np.sum(at_horizon(x, horizon)))
     lower = []
     if k and out["n"]:
         lower = ["mean", "mean_ci"] + [key for key, value in out.items()
                                        if key not in ("n", "n_infinite", "mean", "mean_ci",
                                                       "std")
-                                       and np.max(value) >= horizon * (1 - 1e-9)]
+                                       and at_horizon(np.max(value), horizon)]
     out["censored"] = {"at": float(horizon), "count": k, "lower_bounds": lower}
     return out

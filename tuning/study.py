@@ -255,7 +255,7 @@ def run_tune(spec: TuneSpec, out_dir, log: Callable[[str], None] = _stderr) -> T
     if not controllers.lookup(kind).has_fixed_time_gains:
         raise ConfigError(f"controller.kind: the tuner tunes the FTSMC gains; {kind} has none")
     dt = cfg["simulation"]["dt"]
-    if spec.budget is not None and not spec.no_budget and spec.budget < dt:
+    if spec.budget is not None and spec.budget < dt:
         # scaling the gains to a budget below one step overflows them (1e-300 s: NaN)
         study.fail("budget", f"must be at least simulation.dt ({dt:g} s): a settling time "
                    f"shorter than one step cannot be resolved, got {spec.budget:g}")
