@@ -75,11 +75,10 @@ def _setup_config(precision, uniform_steps):
 
 
 def _setup(precision, uniform_steps, batch, seed=0):
-    import jax.numpy as jnp
     import numpy as np
 
-    from ftsmc_jax import build_setup, stack_scenarios
-    from ftsmc_jax.builders import build_scenario
+    from ftsmc_jax import build_setup
+    from ftsmc_jax.builders import build_scenarios
 
     cfg = _setup_config(precision, uniform_steps)
     setup = build_setup(cfg)
@@ -87,11 +86,7 @@ def _setup(precision, uniform_steps, batch, seed=0):
     q0 = rng.uniform(-0.5, 0.5, (batch, 2))
     dq0 = rng.uniform(-0.5, 0.5, (batch, 2))
     # One resolved config for all: only the initial state and the force index differ.
-    dtype = setup.dtype
-    scenarios = [build_scenario(cfg, index=i).replace(q0=jnp.asarray(a, dtype),
-                                                      dq0=jnp.asarray(b, dtype))
-                 for i, (a, b) in enumerate(zip(q0, dq0))]
-    return cfg, setup, stack_scenarios(scenarios), q0, dq0
+    return cfg, setup, build_scenarios(cfg, batch, q0=q0, dq0=dq0), q0, dq0
 
 
 def _timed(fn, args, repeats):

@@ -120,8 +120,8 @@ def _directions(seed, n, dim):
 
     from ftsmc_jax.forces import trajectory_key
 
-    u = jnp.stack([jax.random.normal(trajectory_key(seed, i), (dim,), jnp.float64)
-                   for i in range(n)])
+    u = jax.vmap(lambda i: jax.random.normal(trajectory_key(seed, i), (dim,), jnp.float64))(
+        jnp.arange(n))
     return u / jnp.linalg.norm(u, axis=1, keepdims=True)
 
 
@@ -133,9 +133,8 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
     import numpy as np
 
     from ftsmc_jax.bounds import bounds_report, exact_reaching_time
-    from ftsmc_jax.builders import build_gains, build_scenario, build_setup
+    from ftsmc_jax.builders import build_gains, build_scenarios, build_setup
     from ftsmc_jax.reference import reference
-    from ftsmc_jax.rollout import stack_scenarios
     from ftsmc_jax.simulator import simulator
     from ftsmc_jax.surface import sliding_surface
 
@@ -160,18 +159,15 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
         cfg = spec.resolve(kind)
         setup = build_setup(cfg)
         qd, dqd, _ = reference(setup.system.reference, jnp.zeros((), setup.dtype))
-        scenarios = []
-        for plant in PLANTS:
-            for i in range(spec.n):
-                s = build_scenario(cfg, index=i)
-                s = s.replace(q0=qd + jnp.asarray(e0[i], setup.dtype),
-                              dq0=dqd + jnp.asarray(de0[i], setup.dtype))
-                if plant == "ideal":
-                    s = s.replace(errors=jax.tree_util.tree_map(jnp.zeros_like, s.errors),
-                                  force=jax.tree_util.tree_map(jnp.zeros_like, s.force))
-                scenarios.append(s)
+        uncertain = build_scenarios(cfg, spec.n, q0=qd + jnp.asarray(e0, setup.dtype),
+                                    dq0=dqd + jnp.asarray(de0, setup.dtype))
+        ideal = uncertain.replace(
+            errors=jax.tree_util.tree_map(jnp.zeros_like, uncertain.errors),
+            force=jax.tree_util.tree_map(jnp.zeros_like, uncertain.force))
+        # in PLANTS' order, as the metrics are split below
+        scenarios = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), uncertain, ideal)
         metrics = jit(jax.vmap(simulator(setup), in_axes=(None, 0)))(
-            setup.system, stack_scenarios(scenarios)).metrics
+            setup.system, scenarios).metrics
         reach = np.asarray(metrics.reaching_time).reshape(2, spec.n, n_j)
         settle = np.asarray(metrics.convergence_time).reshape(2, spec.n, n_j)
         diverged = np.asarray(metrics.diverged).reshape(2, spec.n)

@@ -37,22 +37,18 @@ def measure_throughput(spec: ThroughputSpec) -> dict:
     spec.check()
     study.enable_precision()
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    from ftsmc_jax import batch_simulator, build_setup, resolve_config, stack_scenarios
-    from ftsmc_jax.builders import build_scenario, check_batch_fits
+    from ftsmc_jax import batch_simulator, build_setup, resolve_config
+    from ftsmc_jax.builders import build_scenarios, check_batch_fits
 
     cfg = resolve_config(values={"simulation.t_final": spec.t_final,
                                  "simulation.precision": spec.precision})
     check_batch_fits(cfg, spec.batch, "--batch", method="rk4")     # the fixed grid's loop
     setup = build_setup(cfg)
     rng = np.random.default_rng(0)
-    scenarios = []
-    for i in range(spec.batch):
-        q0 = jnp.asarray(rng.uniform(-0.5, 0.5, 2), setup.dtype)
-        scenarios.append(build_scenario(cfg, index=i).replace(q0=q0))
-    batch = stack_scenarios(scenarios)
+    q0 = rng.uniform(-0.5, 0.5, (spec.batch, 2))
+    batch = build_scenarios(cfg, spec.batch, q0=q0)
     run = batch_simulator(setup.grid, setup.metric_config)
     start = time.perf_counter()
     compiled = run.lower(setup.system, batch).compile()

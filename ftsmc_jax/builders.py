@@ -104,6 +104,22 @@ def build_scenario(cfg, dtype=None, index=0) -> Scenario:
                     force=build_force(cfg, index, dtype))
 
 
+def build_scenarios(cfg, count: int, dtype=None, q0=None, dq0=None) -> Scenario:
+    """Scenarios ``0 .. count - 1`` of ``cfg`` stacked on a leading axis: each index's
+    :func:`build_scenario`, built by one ``vmap`` over the indices (built one by one, each
+    costs ~0.7 ms of dispatch: 12 min for a million). The same draws, bit for bit, except
+    that a multisine's amplitudes, normalised by their sum, may differ in the last bits:
+    XLA orders a large array's sum differently. ``q0`` and ``dq0`` (``(count, joints)``), where
+    given, replace the configured initial state."""
+    dtype = dtype or dtype_of(cfg)
+    batch = jax.vmap(lambda index: build_scenario(cfg, dtype, index))(jnp.arange(count))
+    if q0 is not None:
+        batch = batch.replace(q0=jnp.asarray(q0, dtype))
+    if dq0 is not None:
+        batch = batch.replace(dq0=jnp.asarray(dq0, dtype))
+    return batch
+
+
 def build_metric_config(cfg) -> MetricConfig:
     return MetricConfig(**cfg["metrics"])
 

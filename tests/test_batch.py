@@ -79,3 +79,32 @@ def test_stacked_scenarios_are_the_scenarios_bit_for_bit_inside_jit_and_out():
         assert got.dtype == inside.dtype == want.dtype and got.shape == want.shape
         np.testing.assert_array_equal(np.asarray(got), want)
         np.testing.assert_array_equal(np.asarray(inside), want)
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+def test_scenarios_built_at_once_are_the_scenarios_built_one_by_one(precision):
+    """``build_scenarios`` vmaps ``build_scenario`` over the indices: the same draws for
+    every force family, bit for bit, except a multisine's normalised amplitudes, which may
+    round differently in the last bits (XLA sums a large array in another order; 300
+    scenarios are past that size on this project's machines). The given initial states
+    replace the configured ones."""
+    from ftsmc_jax.builders import build_scenarios
+
+    count = 300
+    rng = np.random.default_rng(SEED)
+    q0, dq0 = rng.uniform(-1, 1, (2, count, 2))
+    for kind in ("paper", "none", "multisine", "noise", "steps"):
+        cfg = resolve_config(values={"disturbance.kind": kind, "simulation.precision": precision})
+        built = build_scenarios(cfg, count, q0=q0, dq0=dq0)
+        one_by_one = stack_scenarios([build_scenario(cfg, index=i) for i in range(count)])
+        one_by_one = one_by_one.replace(q0=np.asarray(q0, built.q0.dtype),
+                                        dq0=np.asarray(dq0, built.q0.dtype))
+        for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(built),
+                                     jax.tree_util.tree_leaves(one_by_one)):
+            got, want = np.asarray(got), np.asarray(want)
+            assert got.dtype == want.dtype and got.shape == want.shape, (kind, path)
+            if kind == "multisine" and jax.tree_util.keystr(path) == ".force.amplitude":
+                # the sum's rounding, carried through one division and one product
+                np.testing.assert_allclose(got, want, rtol=4 * np.finfo(got.dtype).eps)
+            else:
+                np.testing.assert_array_equal(got, want, err_msg=f"{kind} {path}")
