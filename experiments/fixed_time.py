@@ -29,6 +29,8 @@ from ftsmc_jax.stats import at_horizon
 from ftsmc_jax.xla_options import jit
 
 PLANTS = ("uncertain", "ideal")
+#: the runs whose exact reaching times are computed at once
+_BLOCK = 1024
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -175,9 +177,12 @@ def fixed_time_study(spec: FixedTimeSpec, log: Callable[[str], None] = print) ->
             jnp.asarray(e0), jnp.asarray(de0)))
         # time from |S0| down to the reaching band, by the exact integral of (9)
         band = jnp.full((n_j,), spec.reach_band)
-        predicted = np.asarray(jax.vmap(lambda s: jnp.maximum(
-            exact_reaching_time(gains, s) - exact_reaching_time(gains, band), 0.0))(
-            jnp.asarray(S0)))
+        predict = jax.vmap(lambda s: jnp.maximum(
+            exact_reaching_time(gains, s) - exact_reaching_time(gains, band), 0.0))
+        # in blocks: the integral's quadrature holds 8,000 points per joint and run (a
+        # study of 2e5 runs needed 25.6 GB at once)
+        predicted = np.concatenate([np.asarray(predict(jnp.asarray(S0[i:i + _BLOCK])))
+                                    for i in range(0, spec.n, _BLOCK)])
         # the exact prediction holds only for a surface that obeys the reaching law (9)
         obeys = controllers.lookup(kind).obeys_reaching_law
         for p, plant in enumerate(PLANTS):

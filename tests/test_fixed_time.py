@@ -119,10 +119,16 @@ def test_bad_options(bad, where, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_one_python_call_on_a_spec_matches_the_command(tmp_path):
-    """No argparse: a spec and one function call give the command's bytes."""
+def test_one_python_call_on_a_spec_matches_the_command(tmp_path, monkeypatch):
+    """No argparse: a spec and one function call give the command's bytes. The call's exact
+    reaching times are computed in blocks of 2 runs (a block and a part), the command's in
+    one: the same bytes."""
+    import ftsmc_experiments.fixed_time as fixed_time
+
     spec = FixedTimeSpec(n=3, e0_min=0.01, e0_max=1.0, t_final=0.05, controllers=("ftsmc",))
-    result = run_fixed_time(spec, tmp_path / "python", log=None)
+    with monkeypatch.context() as patched:
+        patched.setattr(fixed_time, "_BLOCK", 2)
+        result = run_fixed_time(spec, tmp_path / "python", log=None)
     assert main(["fixed-time", "--n", "3", "--e0-min", "0.01", "--e0-max", "1", "--t-final",
                  "0.05", "--controllers", "ftsmc", "--out", str(tmp_path / "cli")]) == 0
     data = (tmp_path / "python" / "fixed_time.json").read_bytes()
