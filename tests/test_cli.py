@@ -186,6 +186,35 @@ def test_a_write_that_fails_at_run_time_is_one_line_and_leaves_the_output_untouc
     assert {p.name: p.stat().st_mtime_ns for p in simulated.iterdir()} == before
 
 
+def test_memory_that_runs_out_part_way_is_one_line_naming_the_size_option(
+        capsys, tmp_path, monkeypatch):
+    """The size checks before any work are lower bounds. Where XLA itself then fails to
+    allocate (here a real 4 TiB request), the command says so in one line naming its size
+    option, with status 2 and nothing written; another runtime error still raises."""
+    import jax
+    import jax.numpy as jnp
+
+    import ftsmc_experiments.fixed_time as fixed_time
+
+    def too_large(spec, log):
+        jax.jit(lambda a: jnp.broadcast_to(a, (2**40,)) + 1)(jnp.float32(1)).block_until_ready()
+
+    monkeypatch.setattr(fixed_time, "fixed_time_study", too_large)
+    out = tmp_path / "ft"
+    assert main(["fixed-time", "--n", "4", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("ftsmc: error: --n: too large for this machine's memory")
+    assert "4 TiB" in err[-1] and "Traceback" not in "".join(err)
+    assert not out.exists()
+
+    def broken(spec, log):
+        raise RuntimeError("not memory")
+
+    monkeypatch.setattr(fixed_time, "fixed_time_study", broken)
+    with pytest.raises(RuntimeError, match="not memory"):
+        main(["fixed-time", "--n", "4", "--out", str(out)])
+
+
 def test_a_study_in_another_commands_folder_is_refused(capsys, simulated):
     """A Monte Carlo study or a tuning run (new or resumed) in the folder of a simulation:
     their files would mix with its files. Refused, and the folder left as it was."""

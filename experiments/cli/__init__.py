@@ -30,6 +30,29 @@ NOTHING_HALF_WRITTEN = ("no partial results written (montecarlo and tune keep th
 UNCACHED = ("config", "bench", "throughput")
 
 
+#: what sets how much a command holds at once, named when XLA runs out of memory part way
+#: (the size checks before any work are lower bounds: what passes them may still not fit)
+SIZE_OPTIONS = {"fixed-time": "--n", "tune": "--batch", "bench": "--batch",
+                "throughput": "--batch", "montecarlo": "--workers or rbf.nodes"}
+SIZE_DEFAULT = "rbf.nodes or simulation.t_final"
+
+
+def out_of_memory(exc: Exception, command: str | None) -> str | None:
+    """The one-line message of an XLA allocation that failed (None: not one)."""
+    import re
+
+    from ftsmc_jax._machine import format_bytes, memory_bytes
+
+    text = str(exc)
+    if "RESOURCE_EXHAUSTED" not in text and "Out of memory" not in text:
+        return None
+    asked = re.search(r"allocating (\d+) bytes", text)
+    what = f"could not allocate {format_bytes(int(asked[1]))}" if asked else "ran out of memory"
+    option = SIZE_OPTIONS.get(command, SIZE_DEFAULT)
+    return (f"{option}: too large for this machine's memory part way through (XLA {what}; "
+            f"the machine has {format_bytes(memory_bytes())}); {NOTHING_HALF_WRITTEN}")
+
+
 class UsageError(Exception):
     """Bad command-line usage (one line)."""
 
@@ -285,6 +308,7 @@ def main(argv=None) -> int:
     from ftsmc_jax.config import ConfigError
 
     argv = sys.argv[1:] if argv is None else list(argv)
+    args = None
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -306,6 +330,12 @@ def main(argv=None) -> int:
         print(f"ftsmc: error: {exc.strerror or exc}{where}; {NOTHING_HALF_WRITTEN}",
               file=sys.stderr)
         return 1
+    except RuntimeError as exc:    # XLA's JaxRuntimeError is one
+        line = out_of_memory(exc, getattr(args, "command", None))
+        if line is None:
+            raise
+        print(f"ftsmc: error: {line}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print(f"ftsmc: interrupted; {NOTHING_HALF_WRITTEN}", file=sys.stderr)
         return 130
