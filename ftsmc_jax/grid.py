@@ -60,11 +60,14 @@ MAX_GRADED_STEPS = 10_000_000
 def time_grid(t_final: float, dt: float, dt_first: float | None = None, growth: float = 1.02,
               save_every: float | None = None) -> TimeGrid:
     """Build the graded grid. ``dt_first=None`` (or ``>= dt``) gives a uniform grid."""
-    n_cells = _whole_ratio(t_final, dt, "simulation.t_final must be a whole number of dt")
+    n_cells = _whole_ratio(t_final, dt, f"simulation.t_final: must be a whole number of "
+                           f"simulation.dt (got {t_final:g} s and {dt:g} s)")
     stride = 1 if save_every is None else _whole_ratio(
-        save_every, dt, "simulation.save_every must be a whole number of dt")
+        save_every, dt, f"simulation.save_every: must be a whole number of simulation.dt "
+                        f"(got {save_every:g} s and {dt:g} s)")
     if n_cells % stride:
-        raise ValueError("simulation.t_final must be a whole number of simulation.save_every")
+        raise ValueError(f"simulation.t_final: must be a whole number of simulation.save_every "
+                         f"(got {t_final:g} s and {save_every:g} s)")
 
     ts, hs, cells = [], [], []
     t, cell = 0.0, 0          # t is exactly cell * dt whenever a step lands on a boundary

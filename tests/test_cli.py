@@ -77,6 +77,11 @@ BAD = [
     (["--set", "solver.order=4"], "solver"),
     (["--set", "controller.kind=pid"], "controller.kind"),
     (["--set", "simulation.save_every=0.00007"], "simulation.save_every"),
+    # a grid's cells and samples must tile the horizon: the values named
+    (["--set", "simulation.t_final=0.0105"],
+     "simulation.t_final: must be a whole number of simulation.save_every (got 0.0105 s"),
+    (["--set", "simulation.dt=3e-5"],
+     "simulation.t_final: must be a whole number of simulation.dt (got 40 s and 3e-05 s)"),
     (["--set", "nodot=3"], "nodot"),
     # samples that cannot fit in memory (1e12 of them): refused before any work
     (["--set", "simulation.t_final=1e9"], "simulation.t_final"),
