@@ -282,7 +282,11 @@ def figure(result, path):
                 continue
             c = colours[r["controller"]]
             worst = np.max(r["settling_time"], axis=1)
-            ax.plot(m, worst, "o-", color=c, ms=3.5, lw=1.0,
+            # a start inside the band settles at t = 0, off a log axis: left out, not drawn
+            # as a line down to the axis; a line joins the runs only while they are few
+            # enough to follow
+            ax.plot(m, np.where(worst > 0, worst, np.nan), "o-" if len(m) <= 100 else "o",
+                    color=c, ms=3.5 if len(m) <= 100 else 1.5, lw=1.0,
                     label=f"{r['controller']}: settling (worst joint)")
             # a run still outside the band at the horizon: its settling time is at least that
             cut = at_horizon(worst, result["t_final"])
