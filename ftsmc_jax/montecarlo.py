@@ -665,14 +665,27 @@ def _progress_printer(runner: StudyRunner, log):
         f"up to {runner.workers} at a time; "
         f"{runner.already_done} chunks already done")
 
+    # The first round of chunks (one per worker) carries the compilation, ~25 s of a default
+    # study and most of a short one's: the pace is measured after it (counted from the start,
+    # a 100,000-scenario study of 0.01 s said 2,421 s left after its first chunk, and took 60)
+    first_round = max(1, min(runner.workers, runner.n_chunks - runner.already_done))
+    completions = []
+
     def progress(done_scenarios, todo_scenarios, chunk_index):
-        elapsed = time.perf_counter() - t0
-        rate = done_scenarios / elapsed if elapsed > 0 else 0.0
-        left = (todo_scenarios - done_scenarios) / rate if rate > 0 else float("nan")
+        now = time.perf_counter()
+        completions.append((now, done_scenarios))
+        if done_scenarios >= todo_scenarios:
+            pace = f"{done_scenarios / max(now - t0, 1e-9):.1f}/s in all, done"
+        elif len(completions) > first_round:
+            since, done_then = completions[first_round - 1]
+            rate = (done_scenarios - done_then) / max(now - since, 1e-9)
+            pace = f"{rate:.1f}/s, {(todo_scenarios - done_scenarios) / rate:.0f} s left"
+        else:
+            pace = "time left estimated once the first round (with compiling) is done"
         width = 30
         filled = int(width * done_scenarios / max(1, todo_scenarios))
         line = (f"  [{'#' * filled}{'.' * (width - filled)}] {done_scenarios}/{todo_scenarios}"
-                f" scenarios, {rate:.1f}/s, {left:.0f} s left (chunk {chunk_index})")
+                f" scenarios, {pace} (chunk {chunk_index})")
         if tty:
             print("\r" + line, end="\n" if done_scenarios >= todo_scenarios else "",
                   file=sys.stderr, flush=True)

@@ -497,3 +497,26 @@ def test_studies_on_threads_write_their_figures_safely(reference, tmp_path):
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
         sizes = list(pool.map(draw, range(2)))
     assert all(s > 1000 for sizes_k in sizes for s in sizes_k)
+
+
+def test_the_time_left_is_paced_after_the_first_round(monkeypatch):
+    """The first round of chunks (one per worker) carries the compilation: the time left is
+    the pace of the chunks after it, not of all since the start (which made a short study's
+    first estimate 40x too long)."""
+    import types
+
+    from ftsmc_jax import montecarlo
+
+    runner = types.SimpleNamespace(n=5000, t_final=2.0, n_chunks=5, chunk=1000, n_devices=1,
+                                   workers=2, already_done=0)
+    clock = iter([0.0, 30.0, 31.0, 40.0, 41.0, 50.0])   # the start, then each chunk done
+    monkeypatch.setattr(montecarlo.time, "perf_counter", lambda: next(clock))
+    lines = []
+    progress = montecarlo._progress_printer(runner, lines.append)
+    for i in range(5):
+        progress(1000 * (i + 1), 5000, i)
+    assert all("estimated once the first round" in line for line in lines[1:3])
+    # 1,000 scenarios in the 9 s after the round's last chunk: 2,000 left at 111/s
+    assert "111.1/s, 18 s left" in lines[3]
+    assert "200.0/s, 5 s left" in lines[4]
+    assert "100.0/s in all, done" in lines[5]
