@@ -91,8 +91,9 @@ def torque_figure(path, a, b, label_a, label_b, title):
         ax.set_ylabel(rf"torque $\tau_{i + 1}$ (N m)")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
-        ax.set_title(f"Joint {i + 1}: peak {np.max(np.abs(a['tau'][:, i])):.3g} N m (proposed),"
-                     f" {np.max(np.abs(b['tau'][:, i])):.3g} N m (comparison)", fontsize=9)
+        ax.set_title(f"Joint {i + 1}: peak {np.nanmax(np.abs(a['tau'][:, i])):.3g} N m "
+                     f"(proposed), {np.nanmax(np.abs(b['tau'][:, i])):.3g} N m (comparison)",
+                     fontsize=9)
     axes[-1, 0].set_xlabel("time (s, linear below 0.01 s, logarithmic above)")
     fig.suptitle(title)
     _save(fig, path)
@@ -109,8 +110,10 @@ def disturbance_figure(path, a, title, t_from=0.5):
                 label=r"true composite disturbance $\varpi$")
         ax.plot(t, a["disturbance_estimate"][:, i], color="tab:red", lw=1.0, ls="--",
                 label=r"network estimate $\hat\varpi = \hat W^T \psi$")
-        # The first instants carry the model-error part of the 3e6 N m start; scale to the rest.
+        # The first instants carry the model-error part of the 3e6 N m start; scale to the rest
+        # (the finite part: a run halted and flagged has NaN samples after the halt)
         tail = np.abs(a["disturbance"][t >= t_from, i])
+        tail = tail[np.isfinite(tail)]
         span = max(float(tail.max()) if tail.size else 1.0, 1e-9)
         ax.set_ylim(-1.8 * span, 1.8 * span)
         ax.set_ylabel(f"joint {i + 1} (N m)")

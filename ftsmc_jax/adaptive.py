@@ -350,6 +350,13 @@ def adaptive_loop(t_final: float, save_every: float,
         dtype = t.dtype
         t_end = jnp.asarray(t_final, dtype)
         h = jnp.minimum(jnp.minimum(h_prop, jnp.asarray(save_every, dtype)), t_end - t)
+        if save:
+            # A step writes at most one sample, so none may pass two sample times. Within
+            # save_every it can: the times k * save_every in the precision are not evenly
+            # spaced, and t, a sum of steps, runs ahead of them (in float32 from t = 8 s by
+            # 4e-7 s a step of 1e-3 s). The cap binds only there; in float64 it did not bind
+            # on the paper's runs (the same bytes).
+            h = jnp.minimum(h, (k_next + 1).astype(dtype) * save_every - t)
         if decision is not None:
             h = decision[0]
         _, fsal, (rhs_run, _, leave_run) = frame(system, scenario)
@@ -425,9 +432,16 @@ def adaptive_loop(t_final: float, save_every: float,
         take = active & accept
         new_samples, new_k = samples, k_next
         if save:
-            # at most one sample per accepted step (h <= save_every), from its dense output
+            # one sample per accepted step that passes its time, from its dense output; one
+            # at the step's very start as well (theta 0): the cap above lets a step end on
+            # the next sample's time, which the step after it writes (asking for ts > t left
+            # that sample unwritten, and every later one NaN)
             ts = k_next.astype(dtype) * save_every
-            write = take & (ts > t) & (ts <= t1 * (1 + 1e-12)) & (k_next < n_samples)
+            # a sample time rounded past the step's end counts as reached: 1e-12 relative,
+            # or 4 ulps in float32, where 12,000 x 1e-3 rounds to 1 ulp past 12 s and the
+            # last sample of a 12 s run was never written
+            slack = max(1e-12, 4 * float(jnp.finfo(dtype).eps))
+            write = take & (ts <= t1 * (1 + slack)) & (k_next < n_samples)
             theta_s = jnp.clip((ts - t) / h, 0.0, 1.0)
             y_s = method.dense(y, y1, step.dense, h, theta_s)
             if warp is not None:
@@ -493,6 +507,12 @@ def adaptive_loop(t_final: float, save_every: float,
         metrics = metrics_finalize(acc, steady_start, t_final)
         trajectory = None
         if save:
+            # the last sample, when the step that ended on t_final wrote the one before it
+            # (a step ended on that one's time: the sample cap in ``attempt``), is the end's
+            pending = (carry.k_next == n_samples - 1) & (t >= jnp.asarray(t_final, t.dtype))
+            samples = jax.tree_util.tree_map(
+                lambda buf, v: buf.at[-1].set(jnp.where(pending, v, buf[-1])),
+                samples, out_final)
             times = jnp.arange(n_samples, dtype=t.dtype) * save_every
             trajectory = Trajectory(t=times, outputs=samples)
         return Rollout(metrics=metrics, final_state=x, trajectory=trajectory, steps=stats)

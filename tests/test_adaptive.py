@@ -320,3 +320,22 @@ def test_each_command_gets_the_integration_its_measurements_chose():
     chosen = ("simulation.method=dopri5",)
     assert FixedTimeSpec(overrides=chosen).resolve()["simulation"]["method"] == "dopri5"
     assert resolved_config(TuneSpec(overrides=chosen))["simulation"]["method"] == "dopri5"
+
+
+def test_float32_samples_lie_at_their_times_over_a_long_horizon():
+    """Past t = 8 s a float32 clock, a sum of steps, runs ahead of the sample times k *
+    save_every (4e-7 s a step of 1e-3 s), so a step could pass two of them: one sample was
+    then never written, and every later one was NaN (from t = 10.3 s on the paper's run).
+    Each sample's reference angle must be the reference at its own time."""
+    from ftsmc_jax.reference import reference
+
+    s = build_setup(resolve_config(overrides=DOPRI5 + [
+        "simulation.precision=float32", "simulation.t_final=12", "controller.kind=ftsmc"]))
+    r = jax.jit(simulator(s, save=True))(s.system, s.scenario)
+    q_ref = np.asarray(r.trajectory.outputs.q_ref)
+    assert np.all(np.isfinite(q_ref)) and np.all(np.isfinite(np.asarray(r.trajectory.outputs.q)))
+    times = np.arange(q_ref.shape[0]) * s.config["simulation"]["save_every"]
+    want = np.stack([np.asarray(reference(s.system.reference, jnp.float32(t))[0]) for t in
+                     times[::97]])
+    # float32 rounding of the time (1e-6 s at 12 s) and of the sine, not a step's 1e-3 s
+    np.testing.assert_allclose(q_ref[::97], want, atol=1e-6)

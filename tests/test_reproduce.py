@@ -222,3 +222,17 @@ def test_a_time_cut_off_by_the_horizon_leaves_its_claims_undetermined():
     assert claims(0.2, [0.2, 0.1])["proposed_vs_ntsmc_settling_time"] is False
     both = claims(0.2, [0.2, 0.2])          # both cut off at 0.2 s: unknown which is smaller
     assert both["proposed_vs_ntsmc_settling_time"] is None
+
+
+def test_the_figures_of_a_halted_run_are_drawn_from_its_finite_samples(tmp_path):
+    """A run halted and flagged has NaN samples after the halt (float32's [8]-[9] runs at the
+    reference step): Fig. 5 scales its axis to the finite ones (it raised "Axis limits cannot
+    be NaN or Inf")."""
+    from ftsmc_experiments import paper_figures
+
+    t = np.linspace(0.0, 2.0, 201)
+    wave = np.stack([np.sin(t), 2 * np.cos(t)], axis=1)
+    halted = np.where(t[:, None] < 1.2, wave, np.nan)
+    run = {"t": t, "disturbance": halted, "disturbance_estimate": 0.9 * halted}
+    paper_figures.disturbance_figure(tmp_path / "fig5.png", run, "halted")
+    assert (tmp_path / "fig5.png").stat().st_size > 1000
