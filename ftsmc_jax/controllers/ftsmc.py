@@ -148,7 +148,7 @@ def _check_nodes(cfg):
     in memory (checked only for the law that has the network)."""
     if cfg["controller"]["kind"] != FTSMCRBF.name:
         return
-    width = 8 if cfg["simulation"]["precision"] == "float64" else 4
+    width = jnp.dtype(cfg["simulation"]["precision"]).itemsize
     weights = len(cfg["arm"]["masses"]) * cfg["rbf"]["nodes"] * width
     check_lanes_fit(1, weights, cfg["simulation"]["method"], "rbf.nodes")
 
